@@ -1,0 +1,91 @@
+"""The ``safevar`` command line.
+
+Each command lives in its own module that exposes ``add_arguments(parser)`` and ``run(args) -> int``; only the
+module of the command being run is imported, so ``safevar train safe-ac`` never loads torch. Algorithm flags are
+generated from the algorithm's frozen config (:mod:`safevar.config`). Bad input ends with one line on stderr and
+exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from safevar import __version__
+
+# (command path, module, one-line description)
+COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
+    (("env",), "safevar.experiments.env_info", "show an environment's map and the exact return of a policy"),
+    (("train", "safe-ac"), "safevar.experiments.safe_ac_run", "tabular Safe Actor-Critic, one batch per psi"),
+    (("train", "safe-oc"), "safevar.experiments.safe_oc_run", "tabular Safe Option-Critic, one batch per psi"),
+    (("train", "safe-ppo"), "safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
+    (("evaluate",), "safevar.experiments.evaluate_run", "evaluate a saved Safe PPO run: mean, std, CVaR"),
+    (("reproduce",), "safevar.experiments.reproduce", "reproduce the paper's figures (fig1, oc, or all)"),
+]
+
+GROUPS = {"train": "train an agent (writes a run directory)"}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, as for every other bad input
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _selected(argv: Sequence[str]) -> tuple[str, ...] | None:
+    words = [w for w in argv if not w.startswith("-")]
+    for path, _, _ in COMMANDS:
+        if tuple(words[: len(path)]) == path:
+            return path
+    return None
+
+
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="safevar",
+        description="Safe policy learning with constrained return variance.",
+    )
+    parser.add_argument("--version", action="version", version=f"safevar {__version__}")
+    top = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    top.required = True
+    groups: dict[str, argparse._SubParsersAction] = {}
+    selected = _selected(argv)
+    for path, module, description in COMMANDS:
+        if len(path) == 1:
+            sub = top.add_parser(path[0], help=description, description=description)
+        else:
+            if path[0] not in groups:
+                group_parser = top.add_parser(path[0], help=GROUPS[path[0]], description=GROUPS[path[0]])
+                groups[path[0]] = group_parser.add_subparsers(dest="subcommand", metavar="ALGORITHM")
+                groups[path[0]].required = True
+            sub = groups[path[0]].add_parser(path[1], help=description, description=description)
+        sub.set_defaults(_module=module)
+        if path == selected:
+            importlib.import_module(module).add_arguments(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except KeyboardInterrupt:
+        print("safevar: interrupted; results already written are kept", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
+        print(f"safevar: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, OSError) and exc.filename and exc.strerror:
+        text = f"{exc.strerror}: {exc.filename}"
+    return " ".join(text.split())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

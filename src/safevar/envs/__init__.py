@@ -1,0 +1,1 @@
+def register_envs() -> None: pass

@@ -1,0 +1,25 @@
+"""Pure maths shared by every agent: arrays in, arrays out, no state.
+
+Conventions (after rlax): a step's inputs carry the suffix of the step they come from; termination is folded into
+``discounts`` (``gamma * (1 - terminated)``); ``values`` is one step longer than ``rewards`` for a single trajectory.
+"""
+
+from safevar.maths.returns import (
+    discounted_returns,
+    gae,
+    gamma_bar,
+    lambda_returns,
+    td_error,
+    variance_gae,
+    variance_td_target,
+)
+
+__all__ = [
+    "discounted_returns",
+    "gae",
+    "gamma_bar",
+    "lambda_returns",
+    "td_error",
+    "variance_gae",
+    "variance_td_target",
+]
