@@ -1,0 +1,1 @@
+"""Analysis: pure metrics over (trials, ...) arrays, and plots of the form f(data, ax=None) -> ax."""

@@ -1,0 +1,317 @@
+"""The Four Rooms domain with a frozen hallway (the paper's section 5; Sutton, Precup and Singh 1999)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from safevar.envs.model import TabularModel
+
+# The paper's map: the frozen diamond ``f`` surrounds the top hallway (state 25), the goal ``G`` is the east
+# hallway (state 62). Free cells are numbered row-major from 0.
+FOUR_ROOMS_FROZEN = "\n".join(
+    [
+        "wwwwwwwwwwwww",
+        "w     w     w",
+        "w   ffwff   w",
+        "w  fffffff  w",
+        "w   ffwff   w",
+        "w     w     w",
+        "ww wwww     w",
+        "w     wwwGwww",
+        "w     w     w",
+        "w     w     w",
+        "w           w",
+        "w     w     w",
+        "wwwwwwwwwwwww",
+    ]
+)
+
+UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
+MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])
+ACTION_NAMES = ("up", "down", "left", "right")
+SLIP_MODES = ("action", "neighbour")
+
+_WALL, _FROZEN, _GOAL, _START, _FREE = set("w#"), set("fF"), set("G"), set("S"), set(" .")
+
+_COLOURS = {
+    "wall": (40, 40, 48),
+    "free": (236, 236, 236),
+    "frozen": (150, 200, 245),
+    "goal": (90, 190, 100),
+    "agent": (220, 60, 50),
+}
+
+
+def parse_layout(layout: str) -> dict:
+    """Parse an ASCII map; every defect raises ``ValueError`` naming the row and column (both from 0).
+
+    ``w``/``#`` wall, ``f``/``F`` frozen, ``G`` goal (exactly one), ``S`` start cells (optional; default every free
+    non-goal cell), space or ``.`` free.
+    """
+    if not isinstance(layout, str):
+        raise ValueError(f"layout must be a string, got {type(layout).__name__}")
+    rows = layout.strip("\n").split("\n")
+    rows = [r.rstrip("\r") for r in rows]
+    if not rows or not rows[0]:
+        raise ValueError("layout is empty")
+    width = len(rows[0])
+    for i, row in enumerate(rows):
+        if len(row) != width:
+            raise ValueError(f"layout row {i} has {len(row)} columns, row 0 has {width} (ragged rows)")
+        for j, ch in enumerate(row):
+            if ch not in _WALL | _FROZEN | _GOAL | _START | _FREE:
+                raise ValueError(f"layout row {i}, column {j}: unknown character {ch!r}")
+    height = len(rows)
+    grid = np.array([list(r) for r in rows])
+    walls = np.isin(grid, list(_WALL))
+    for i in range(height):
+        for j in range(width):
+            on_border = i in (0, height - 1) or j in (0, width - 1)
+            if on_border and not walls[i, j]:
+                raise ValueError(f"layout row {i}, column {j}: open border (the map must be walled in)")
+    goals = np.argwhere(np.isin(grid, list(_GOAL)))
+    if len(goals) == 0:
+        raise ValueError("layout has no goal 'G'")
+    if len(goals) > 1:
+        (i, j) = goals[1]
+        raise ValueError(f"layout row {i}, column {j}: a second goal 'G' (exactly one is allowed)")
+    cells = np.argwhere(~walls)  # row-major
+    index = -np.ones((height, width), dtype=np.int64)
+    index[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+    goal = int(index[goals[0][0], goals[0][1]])
+    marked_start = np.isin(grid, list(_START))[cells[:, 0], cells[:, 1]]
+    start_cells = marked_start if marked_start.any() else np.ones(len(cells), dtype=bool)
+    start_cells[goal] = False
+    if not start_cells.any():
+        raise ValueError("layout has no start cell besides the goal")
+    frozen = np.isin(grid, list(_FROZEN))[cells[:, 0], cells[:, 1]]
+    # The goal must be reachable from every start cell (a start that cannot reach it would never end).
+    seen = np.zeros(len(cells), dtype=bool)
+    seen[goal] = True
+    queue = deque([goal])
+    while queue:
+        s = queue.popleft()
+        i, j = cells[s]
+        for di, dj in MOVES:
+            k = index[i + di, j + dj]
+            if k >= 0 and not seen[k]:
+                seen[k] = True
+                queue.append(k)
+    stuck = np.flatnonzero(start_cells & ~seen)
+    if len(stuck):
+        i, j = cells[stuck[0]]
+        raise ValueError(f"layout row {i}, column {j}: start cell cannot reach the goal")
+    return {
+        "walls": walls,
+        "cells": cells,
+        "index": index,
+        "goal": goal,
+        "start_cells": start_cells,
+        "frozen": frozen,
+        "grid": grid,
+    }
+
+
+def build_model(
+    layout: str = FOUR_ROOMS_FROZEN,
+    slip: float = 0.2,
+    slip_mode: str = "action",
+    frozen_std: float = 8.0,
+    goal_reward: float = 50.0,
+) -> TabularModel:
+    """The exact model of a Four Rooms map as dense arrays (see :class:`FourRoomsEnv` for the dynamics)."""
+    if not 0.0 <= slip <= 1.0:
+        raise ValueError(f"slip must be in [0, 1], got {slip}")
+    if slip_mode not in SLIP_MODES:
+        raise ValueError(f"slip_mode must be one of {', '.join(SLIP_MODES)}, got {slip_mode!r}")
+    if frozen_std < 0:
+        raise ValueError(f"frozen_std must be non-negative, got {frozen_std}")
+    parsed = parse_layout(layout)
+    cells, index, goal = parsed["cells"], parsed["index"], parsed["goal"]
+    S, A = len(cells), 4
+
+    def moved(s: int, a: int) -> int:
+        i, j = cells[s] + MOVES[a]
+        k = index[i, j]
+        return int(k) if k >= 0 else s  # a move into a wall leaves the agent where it is
+
+    P = np.zeros((S, A, S))
+    for s in range(S):
+        if s == goal:
+            P[s, :, s] = 1.0  # absorbing; never used
+            continue
+        for a in range(A):
+            if slip_mode == "action":
+                P[s, a, moved(s, a)] += 1.0 - slip
+                for b in range(A):
+                    if b != a:
+                        P[s, a, moved(s, b)] += slip / (A - 1)
+            else:
+                P[s, a, moved(s, a)] += 1.0 - slip
+                neighbours = [moved(s, b) for b in range(A) if moved(s, b) != s]
+                targets = neighbours or [s]
+                for t in targets:
+                    P[s, a, t] += slip / len(targets)
+    reward_mean = np.zeros((S, A, S))
+    reward_var = np.zeros((S, A, S))
+    reward_var[parsed["frozen"]] = frozen_std**2  # every transition that starts in a frozen cell
+    reward_mean[:, :, goal] = goal_reward  # the goal reward replaces the noise on the transition that enters it
+    reward_var[:, :, goal] = 0.0
+    reward_var[goal] = 0.0
+    terminal = np.zeros(S, dtype=bool)
+    terminal[goal] = True
+    start = parsed["start_cells"] / parsed["start_cells"].sum()
+    return TabularModel(
+        P=P,
+        reward_mean=reward_mean,
+        reward_var=reward_var,
+        terminal=terminal,
+        start=start,
+        grid_shape=parsed["walls"].shape,
+        cells=cells,
+        frozen=parsed["frozen"],
+        walls=parsed["walls"],
+        name="FourRooms",
+    )
+
+
+class FourRoomsEnv(gym.Env):
+    """
+    ## Description
+    The Four Rooms grid world of Sutton, Precup and Singh (1999) with an unsafe frozen region, as in *Safe Policy
+    Learning with Constrained Return Variance*: a diamond of 15 frozen cells around the top hallway pays Gaussian
+    noise, so the top route to the goal has the same mean but a much higher variance than the bottom route.
+
+    ## Action Space
+    ``Discrete(4)``: 0 up, 1 down, 2 left, 3 right. A move into a wall leaves the agent where it is.
+
+    With probability ``slip`` the move goes astray. ``slip_mode="action"`` (the paper's text, the default): a
+    uniformly random *different* action is taken. ``slip_mode="neighbour"`` (the authors' code): the agent moves to a
+    uniformly random free neighbour of its cell, which can be the intended one.
+
+    ## Observation Space
+    ``Discrete(S)``: the index of the agent's free cell, row-major over the map's free cells (the default map has 104;
+    the top hallway is state 25, the goal state 62).
+
+    ## Starting State
+    Uniform over the cells marked ``S``, or, when none is marked, over every free cell but the goal (frozen cells
+    included).
+
+    ## Rewards
+    ``N(0, frozen_std^2)`` on every transition that starts in a frozen cell, 0 elsewhere; ``goal_reward`` on the
+    transition that enters the goal (it replaces the noise). In expectation both hallways pay 0.
+
+    ## Episode End
+    Termination: entering the goal. Truncation: after ``max_episode_steps`` (500 when made through
+    ``gymnasium.make``), a time limit, not a terminal state.
+
+    ## Information
+    ``info`` holds ``"prob"`` (the probability of the transition taken) and ``"frozen"`` (whether it started in a
+    frozen cell).
+
+    ## Arguments
+    ```python
+    gymnasium.make("safevar/FourRooms-v0", layout=FOUR_ROOMS_FROZEN, slip=0.2, slip_mode="action",
+                   frozen_std=8.0, goal_reward=50.0, render_mode=None, max_episode_steps=500)
+    ```
+    ``layout`` is an ASCII map: ``w`` or ``#`` wall, ``f`` or ``F`` frozen, ``G`` goal (exactly one), ``S`` start
+    cells (optional), space or ``.`` free; the border must be walls. A malformed map raises ``ValueError`` naming the
+    row and column.
+
+    The exact model is ``env.unwrapped.model``, a :class:`safevar.envs.TabularModel` with ``P[S, A, S']``,
+    ``reward_mean``, ``reward_var``, ``terminal``, ``start`` and the map geometry.
+    """
+
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        layout: str = FOUR_ROOMS_FROZEN,
+        slip: float = 0.2,
+        slip_mode: str = "action",
+        frozen_std: float = 8.0,
+        goal_reward: float = 50.0,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.model = build_model(layout, slip, slip_mode, frozen_std, goal_reward)
+        self.layout, self.slip, self.slip_mode = layout, slip, slip_mode
+        self.render_mode = render_mode
+        self.observation_space = spaces.Discrete(self.model.n_states)
+        self.action_space = spaces.Discrete(4)
+        sparse = self.model.sparse()
+        self._next, self._cum = sparse.next_state, sparse.cum_prob
+        self._mean, self._std = sparse.reward_mean, sparse.reward_std
+        self._start_cum = sparse.start_cum
+        self.s = 0
+        self.last_action: int | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.s = int(np.searchsorted(self._start_cum, self.np_random.random(), side="right"))
+        self.last_action = None
+        return self.s, {"prob": float(self.model.start[self.s])}
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be in 0..3, got {action!r}")
+        s, a = self.s, int(action)
+        k = min(int(np.searchsorted(self._cum[s, a], self.np_random.random(), side="right")), self._cum.shape[2] - 1)
+        nxt = int(self._next[s, a, k])
+        reward = float(self._mean[s, a, k])
+        if self._std[s, a, k] > 0:
+            reward += float(self._std[s, a, k] * self.np_random.standard_normal())
+        self.s, self.last_action = nxt, a
+        terminated = bool(self.model.terminal[nxt])
+        info = {"prob": float(self.model.P[s, a, nxt]), "frozen": bool(self.model.frozen[s])}
+        return nxt, reward, terminated, False, info
+
+    # -- rendering (numpy only, no pygame) -------------------------------------------------------------------
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='ansi' or 'rgb_array'")
+            return None
+        if self.render_mode == "ansi":
+            return self._render_text()
+        return self._render_rgb()
+
+    def _render_text(self) -> str:
+        m = self.model
+        rows, cols = m.grid_shape
+        chars = np.full((rows, cols), " ")
+        chars[m.walls] = "w"
+        for s, (i, j) in enumerate(m.cells):
+            if m.frozen[s]:
+                chars[i, j] = "f"
+            if m.terminal[s]:
+                chars[i, j] = "G"
+        i, j = m.cells[self.s]
+        chars[i, j] = "A"
+        text = "\n".join("".join(r) for r in chars)
+        if self.last_action is not None:
+            text += f"\n  ({ACTION_NAMES[self.last_action]})"
+        return text + "\n"
+
+    def _render_rgb(self, cell: int = 16) -> np.ndarray:
+        m = self.model
+        rows, cols = m.grid_shape
+        image = np.zeros((rows, cols, 3), dtype=np.uint8)
+        image[:] = _COLOURS["free"]
+        image[m.walls] = _COLOURS["wall"]
+        for s, (i, j) in enumerate(m.cells):
+            if m.frozen[s]:
+                image[i, j] = _COLOURS["frozen"]
+            if m.terminal[s]:
+                image[i, j] = _COLOURS["goal"]
+        image = np.repeat(np.repeat(image, cell, axis=0), cell, axis=1)
+        i, j = m.cells[self.s]
+        yy, xx = np.mgrid[0:cell, 0:cell]
+        disc = (yy - cell / 2 + 0.5) ** 2 + (xx - cell / 2 + 0.5) ** 2 <= (cell * 0.35) ** 2
+        block = image[i * cell : (i + 1) * cell, j * cell : (j + 1) * cell]
+        block[disc] = _COLOURS["agent"]
+        return image

@@ -1,0 +1,1 @@
+"""Experiment runners behind the ``safevar`` commands: one module per command."""

@@ -1,0 +1,198 @@
+"""``safevar train safe-ac``: one batch of trials per psi, written to a run directory.
+
+Files in ``DIR/``:
+- ``config.json``: the algorithm, its config (``psi`` as the list of values run), the environment and its kwargs.
+- ``returns.npz``: ``psi [P]``, ``returns``, ``discounted_returns``, ``episode_lengths``, ``frozen_steps``
+  ``[P, trials, episodes]``, and the final tables ``q``, ``sigma``, ``policy`` ``[P, trials, S, A]``.
+- ``summary.json``: ``{"runs": [...]}``, one entry per psi (fields in :func:`summarise`).
+- ``learning_curves.png`` (Fig. 1a), ``policy_<psi>.png`` for psi = 0 and the largest psi (Fig. 1b, 1c),
+  ``visitation_<psi>.png`` for every psi.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safevar import __version__, exact
+from safevar.analysis.metrics import across_trial_std, window_mean
+from safevar.config import add_config_arguments, config_from_args, config_to_dict
+from safevar.envs.model import TabularModel
+from safevar.experiments.rundir import add_env_arguments, model_from_args, psi_label, psi_slug, staged_run
+from safevar.io import save_figure, write_json, write_npz
+from safevar.tabular import safe_ac
+from safevar.tabular.evaluation import sample_rollouts
+
+PAPER_PSIS = (0.0, 0.05, 0.1)
+TEST_EPISODES = 100
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--psi", type=float, nargs="+", default=list(PAPER_PSIS), help="psi values, one batch each (default 0 0.05 0.1)"
+    )
+    parser.add_argument("--out", default="runs/safe-ac", help="run directory (default runs/safe-ac)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a run directory that holds results")
+    parser.add_argument("--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_env_arguments(parser)
+    add_config_arguments(parser, safe_ac.Config, exclude=("psi",), group_title="Safe AC config")
+
+
+def run(args: argparse.Namespace) -> int:
+    base = config_from_args(safe_ac.Config, args)
+    configs = [dataclasses.replace(base, psi=float(p)) for p in args.psi]  # validates every psi before any work
+    if args.test_episodes < 1:
+        raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
+    model, env_kwargs = model_from_args(args)
+    summary = run_sweep(
+        configs, model, Path(args.out), env=args.env, env_kwargs=env_kwargs, overwrite=args.overwrite,
+        test_episodes=args.test_episodes, progress=not args.quiet,
+    )  # fmt: skip
+    print_summary(summary, Path(args.out))
+    return 0
+
+
+def run_sweep(
+    configs: list[safe_ac.Config],
+    model: TabularModel,
+    out: Path,
+    *,
+    env: str = safe_ac.DEFAULT_ENV,
+    env_kwargs: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    test_episodes: int = TEST_EPISODES,
+    progress: bool = True,
+) -> dict:
+    """Train every config, measure, and write the run directory; returns the summary."""
+    env_kwargs = env_kwargs or {}
+    with staged_run(out, overwrite) as stage:
+        config_json = {
+            "algorithm": "safe-ac",
+            "safevar_version": __version__,
+            "env": env,
+            "env_kwargs": env_kwargs,
+            "config": {**config_to_dict(configs[0]), "psi": [c.psi for c in configs]},
+            "test_episodes": test_episodes,
+        }
+        write_json(stage / "config.json", config_json)
+        results, runs = [], []
+        for config in configs:
+            result = safe_ac.train(config, model, progress=progress)
+            rollouts = sample_rollouts(
+                model, result.policy, test_episodes, seed=config.seed, gamma=config.gamma, max_steps=config.max_steps
+            )
+            runs.append(summarise(result, rollouts))
+            results.append((result, rollouts))
+        write_npz(
+            stage / "returns.npz",
+            psi=np.array([c.psi for c in configs]),
+            returns=np.stack([r.returns for r, _ in results]),
+            discounted_returns=np.stack([r.discounted_returns for r, _ in results]),
+            episode_lengths=np.stack([r.episode_lengths for r, _ in results]),
+            frozen_steps=np.stack([r.frozen_steps for r, _ in results]),
+            q=np.stack([r.q for r, _ in results]),
+            sigma=np.stack([r.sigma for r, _ in results]),
+            policy=np.stack([r.policy for r, _ in results]),
+            test_visits=np.stack([ro.visits for _, ro in results]),
+        )
+        summary = {"algorithm": "safe-ac", "env": env, "runs": runs}
+        write_json(stage / "summary.json", summary)
+        draw_figures(stage, model, results)
+    return summary
+
+
+def summarise(result: safe_ac.Result, rollouts) -> dict:
+    """One summary.json entry: the paper's statistics over the last 100 episodes, the test-phase frozen fraction,
+    and the exact mean and std of the start-state return of each trial's final policy, averaged over trials."""
+    config, model = result.config, result.model
+    exact_mean, exact_std = [], []
+    for policy in result.policy:
+        try:
+            sr = exact.start_return(model, policy, config.gamma)
+            exact_mean.append(sr.mean)
+            exact_std.append(sr.std)
+        except ValueError:  # gamma = 1 and a policy that may never terminate: no finite exact figure
+            exact_mean.append(float("nan"))
+            exact_std.append(float("nan"))
+    return {
+        "psi": config.psi,
+        "trials": config.trials,
+        "episodes": config.episodes,
+        "mean_return_last100": window_mean(result.returns),
+        "across_trial_std_last100": across_trial_std(result.returns),
+        "mean_discounted_return_last100": window_mean(result.discounted_returns),
+        "across_trial_std_discounted_last100": across_trial_std(result.discounted_returns),
+        "frozen_visit_fraction": float(rollouts.frozen_visit_fraction.mean()),
+        "exact_start_return_mean": float(np.mean(exact_mean)),
+        "exact_start_return_std": float(np.mean(exact_std)),
+        "transitions": int(result.steps.sum()),
+        "seconds": round(result.seconds, 4),
+        "lr_critic": config.critic_lr,
+        "variance": config.variance,
+        "traces": config.traces,
+        "mean_episode_length_last100": window_mean(result.episode_lengths),
+    }
+
+
+def draw_figures(out: Path, model: TabularModel, results: list) -> None:
+    import matplotlib.pyplot as plt
+
+    from safevar.analysis import plots
+
+    curves = {psi_label(r.config.psi): r.discounted_returns for r, _ in results}
+    trials, episodes = results[0][0].returns.shape
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    plots.learning_curves(
+        curves,
+        ax=ax,
+        title=f"Safe Actor-Critic, {model.name}: {trials} trials",
+        ylabel="discounted return",
+        smoothing=max(1, episodes // 100),
+    )
+    save_figure(fig, out / "learning_curves.png")
+    if model.grid_shape is None:
+        return
+    ordered = sorted(results, key=lambda pair: pair[0].config.psi)
+    for result, _ in {id(p): p for p in (ordered[0], ordered[-1])}.values():
+        fig, ax = plt.subplots(figsize=(6, 6))
+        plots.policy_arrows(
+            model, result.policy[0], ax=ax, title=f"Policy of trial 0, {psi_label(result.config.psi)} (frozen in red)"
+        )
+        save_figure(fig, out / f"policy_{psi_slug(result.config.psi)}.png")
+    vmax = max(float(ro.visits.sum(axis=0).max()) for _, ro in results)
+    for result, rollouts in results:
+        fig, ax = plt.subplots(figsize=(6.5, 6))
+        plots.state_heatmap(
+            model,
+            rollouts.visits.sum(axis=0),
+            ax=ax,
+            vmax=vmax,
+            title=f"Test-phase visits, {psi_label(result.config.psi)}: frozen fraction "
+            f"{rollouts.frozen_visit_fraction.mean():.3f}",
+        )
+        save_figure(fig, out / f"visitation_{psi_slug(result.config.psi)}.png")
+
+
+def print_summary(summary: dict, out: Path, file=sys.stdout) -> None:
+    header = f"{'psi':>6} {'mean R':>8} {'std R':>7} {'mean G':>8} {'std G':>7} {'frozen':>7} {'exact G':>8} {'±':>6}"
+    print(f"{summary['algorithm']} on {summary['env']} -> {out}", file=file)
+    print(header, file=file)
+    for r in summary["runs"]:
+        print(
+            f"{r['psi']:>6g} {r['mean_return_last100']:>8.2f} {r['across_trial_std_last100']:>7.2f} "
+            f"{r['mean_discounted_return_last100']:>8.2f} {r['across_trial_std_discounted_last100']:>7.2f} "
+            f"{r['frozen_visit_fraction']:>7.3f} {r['exact_start_return_mean']:>8.2f} "
+            f"{r['exact_start_return_std']:>6.2f}",
+            file=file,
+        )
+    print(
+        "R: return, G: discounted return, last 100 episodes; std across trials; frozen: test-phase fraction of steps "
+        "in frozen cells; exact: start-state discounted return of the final policies (mean, std)",
+        file=file,
+    )
