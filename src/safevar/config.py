@@ -89,11 +89,17 @@ def add_config_arguments(
         group.add_argument(flag_name(field.name), help=f"{help_text} (default: {shown})", **kwargs)
 
 
-def config_from_args(config_cls: type, args: argparse.Namespace, **overrides: Any) -> Any:
-    """Build ``config_cls`` from the flags that were given, plus ``overrides``; validation runs in the config."""
+def config_from_args(
+    config_cls: type, args: argparse.Namespace, *, exclude: Iterable[str] = (), **overrides: Any
+) -> Any:
+    """Build ``config_cls`` from the flags that were given, plus ``overrides``; validation runs in the config.
+
+    ``exclude`` names fields whose flags the command defines itself (e.g. ``--psi`` taking several values).
+    """
+    excluded = set(exclude)
     values: dict[str, Any] = {}
     for field in dataclasses.fields(config_cls):
-        if not field.init:
+        if not field.init or field.name in excluded:
             continue
         given = getattr(args, field.name, None)
         if given is not None:

@@ -125,8 +125,7 @@ def state_heatmap(
     rows, cols = model.grid_shape
     grid = np.full((rows, cols), np.nan)
     grid[model.cells[:, 0], model.cells[:, 1]] = values
-    cmap = plt.get_cmap("Blues").copy()
-    cmap.set_bad("0.25")
+    cmap = plt.get_cmap("Blues").with_extremes(bad="0.25")
     im = ax.imshow(grid, cmap=cmap, interpolation="nearest", vmin=0, vmax=vmax)
     plt.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label=label)
     outline_frozen(model, ax)

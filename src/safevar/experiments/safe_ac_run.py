@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    base = config_from_args(safe_ac.Config, args)
+    base = config_from_args(safe_ac.Config, args, exclude=("psi",))
     configs = [dataclasses.replace(base, psi=float(p)) for p in args.psi]  # validates every psi before any work
     if args.test_episodes < 1:
         raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
@@ -179,7 +179,8 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
         save_figure(fig, out / f"visitation_{psi_slug(result.config.psi)}.png")
 
 
-def print_summary(summary: dict, out: Path, file=sys.stdout) -> None:
+def print_summary(summary: dict, out: Path, file=None) -> None:
+    file = sys.stdout if file is None else file
     header = f"{'psi':>6} {'mean R':>8} {'std R':>7} {'mean G':>8} {'std G':>7} {'frozen':>7} {'exact G':>8} {'±':>6}"
     print(f"{summary['algorithm']} on {summary['env']} -> {out}", file=file)
     print(header, file=file)

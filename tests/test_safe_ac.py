@@ -1,0 +1,183 @@
+"""Tabular Safe Actor-Critic: fast kernel vs reference, exact policy evaluation, the paper's effect, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import safevar  # noqa: F401  (registers the environment)
+from safevar import exact
+from safevar.cli import main
+from safevar.envs import build_model
+from safevar.tabular import safe_ac
+
+SMALL_MAP = "\n".join(
+    [
+        "wwwwww",
+        "w  f w",
+        "w ff w",
+        "w   Gw",
+        "wwwwww",
+    ]
+)
+
+
+def _assert_same(fast: safe_ac.Result, ref: safe_ac.Result) -> None:
+    for name in ("q", "sigma", "theta", "returns", "discounted_returns", "episode_lengths", "frozen_steps", "steps"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+
+
+@pytest.mark.parametrize("variance", ["direct", "indirect"])
+@pytest.mark.parametrize("traces", [True, False])
+def test_fast_kernel_matches_reference_step_for_step(variance, traces):
+    config = safe_ac.Config(psi=0.1, trials=3, episodes=15, variance=variance, traces=traces, seed=3)
+    _assert_same(safe_ac.train(config), safe_ac.train_reference(config))
+
+
+def test_fast_matches_reference_on_a_custom_map_with_a_time_limit():
+    model = build_model(SMALL_MAP, slip_mode="neighbour")
+    config = safe_ac.Config(psi=0.05, trials=2, episodes=30, max_steps=7, lr_theta=0.01, temperature=0.5, seed=11)
+    fast, ref = safe_ac.train(config, model), safe_ac.train_reference(config, model)
+    _assert_same(fast, ref)
+    assert fast.episode_lengths.max() == 7  # the time limit truncated some episodes
+
+
+def test_same_seed_same_numbers_and_chunking_changes_nothing():
+    config = safe_ac.Config(psi=0.1, trials=4, episodes=60, seed=5)
+    a = safe_ac.train(config, chunk_episodes=7)
+    b = safe_ac.train(config, chunk_episodes=100)
+    _assert_same(a, b)
+    c = safe_ac.train(dataclasses.replace(config, seed=6))
+    assert not np.array_equal(a.returns, c.returns)
+
+
+def test_lr_theta_zero_keeps_the_uniform_policy():
+    result = safe_ac.train(safe_ac.Config(trials=2, episodes=20, lr_theta=0.0))
+    np.testing.assert_array_equal(result.policy, np.full_like(result.policy, 0.25))
+
+
+@pytest.mark.parametrize("variance", ["direct", "indirect"])
+def test_policy_evaluation_approaches_the_exact_q_and_variance(variance):
+    """lr_theta = 0, lambda = 1: Q -> exact q and sigma (or M - Q^2) -> exact var_q of the uniform policy."""
+    model = build_model(SMALL_MAP)
+    gamma = 0.9
+    config = safe_ac.Config(
+        gamma=gamma, lam=1.0, lr_theta=0.0, lr_critic=0.01, lr_sigma=0.01, traces=False,
+        variance=variance, trials=16, episodes=6000, q_init=0.0, sigma_init=0.0, seed=1,
+    )  # fmt: skip
+    result = safe_ac.train(config, model)
+    truth = exact.evaluate(model, exact.uniform_policy(model), gamma)
+    live = ~model.terminal
+    q_mean = result.q.mean(axis=0)[live]
+    sigma_mean = result.sigma.mean(axis=0)[live]
+    q_err = np.abs(q_mean - truth.q[live]) / np.abs(truth.q[live]).max()
+    var_err = np.abs(sigma_mean - truth.var_q[live]) / truth.var_q[live].max()
+    assert q_err.max() < 0.05, q_err.max()
+    assert var_err.max() < 0.12, var_err.max()
+    # and it is not trivially close: the initial tables were far from the truth
+    assert np.abs(truth.var_q[live]).max() > 100
+
+
+@pytest.mark.slow
+def test_paper_setting_psi_reduces_spread_and_frozen_visits(tmp_path):
+    """Fig. 1: psi = 0.1 against psi = 0 on the paper's setting, 50 trials x 2000 episodes, seeded."""
+    out = tmp_path / "fig1"
+    assert main(["train", "safe-ac", "--psi", "0", "0.1", "--out", str(out), "--quiet"]) == 0
+    runs = {r["psi"]: r for r in json.loads((out / "summary.json").read_text())["runs"]}
+    neutral, safe = runs[0.0], runs[0.1]
+    assert safe["across_trial_std_discounted_last100"] < 0.8 * neutral["across_trial_std_discounted_last100"]
+    assert safe["frozen_visit_fraction"] < 0.5 * neutral["frozen_visit_fraction"]
+    assert safe["mean_discounted_return_last100"] > neutral["mean_discounted_return_last100"] - 3.0
+    assert safe["exact_start_return_std"] < neutral["exact_start_return_std"]
+    assert neutral["mean_discounted_return_last100"] > 38  # the agents learn the task (authors: ~42)
+
+
+def test_train_command_writes_the_documented_directory(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["train", "safe-ac", "--psi", "0", "0.1", "--trials", "3", "--episodes", "40", "--out", str(out), "--quiet"])
+    assert rc == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"config.json", "returns.npz", "summary.json", "learning_curves.png"} <= names
+    assert {"policy_psi0.png", "policy_psi0p1.png", "visitation_psi0.png", "visitation_psi0p1.png"} <= names
+    summary = json.loads((out / "summary.json").read_text())
+    fields = {
+        "psi", "trials", "episodes", "mean_return_last100", "across_trial_std_last100",
+        "mean_discounted_return_last100", "across_trial_std_discounted_last100", "frozen_visit_fraction",
+        "exact_start_return_mean", "exact_start_return_std", "transitions", "seconds",
+    }  # fmt: skip
+    assert [r["psi"] for r in summary["runs"]] == [0.0, 0.1]
+    for r in summary["runs"]:
+        assert fields <= set(r)
+        assert r["trials"] == 3 and r["episodes"] == 40
+    data = np.load(out / "returns.npz")
+    assert data["returns"].shape == (2, 3, 40)
+    assert data["policy"].shape == (2, 3, 104, 4)
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["psi"] == [0.0, 0.1] and config["config"]["trials"] == 3
+    assert "psi" in capsys.readouterr().out
+
+
+def test_train_command_refuses_to_overwrite_results(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")
+    rc = main(["train", "safe-ac", "--trials", "1", "--episodes", "2", "--out", str(out), "--quiet"])
+    assert rc == 2
+    assert "already holds results" in capsys.readouterr().err
+    assert (out / "summary.json").read_text() == "{}"
+
+
+def test_other_environments_through_the_model_conversion(tmp_path):
+    out = tmp_path / "lake"
+    rc = main(["train", "safe-ac", "--env", "FrozenLake-v1", "--psi", "0", "--trials", "2", "--episodes", "30",
+               "--max-steps", "100", "--out", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    assert json.loads((out / "summary.json").read_text())["runs"][0]["trials"] == 2
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--psi", "-0.1"], "psi must be >= 0"),
+        (["--temperature", "0"], "temperature must be > 0"),
+        (["--temperature", "-1"], "temperature must be > 0"),
+        (["--gamma", "1.5"], "gamma must be in [0, 1]"),
+        (["--lam", "-0.2"], "lam (lambda) must be in [0, 1]"),
+        (["--trials", "0"], "trials must be >= 1"),
+        (["--variance", "fancy"], "variance must be one of"),
+        (["--env", "Pendulum-v1"], "needs discrete observations and actions"),
+        (["--env", "NoSuchEnv-v9"], "unknown environment"),
+        (["--layout", "/nonexistent/map.txt"], "no such file"),
+        (["--slip", "2"], "slip must be in [0, 1]"),
+    ],
+)
+def test_bad_input_gives_one_line_and_exit_2(tmp_path, capsys, flags, message):
+    out = tmp_path / "run"
+    rc = main(["train", "safe-ac", "--trials", "1", "--episodes", "1", "--out", str(out), "--quiet", *flags])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_malformed_layout_file_names_row_and_column(tmp_path, capsys):
+    layout = tmp_path / "map.txt"
+    layout.write_text("wwwww\nw  Gw\nw x w\nwwwww\n")
+    rc = main(["train", "safe-ac", "--layout", str(layout), "--trials", "1", "--episodes", "1",
+               "--out", str(tmp_path / "run"), "--quiet"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and "row 2, column 2" in err and err.count("\n") == 1
+
+
+def test_custom_layout_file_runs(tmp_path):
+    layout = tmp_path / "map.txt"
+    layout.write_text(SMALL_MAP + "\n")
+    out = tmp_path / "run"
+    rc = main(["train", "safe-ac", "--layout", str(layout), "--trials", "2", "--episodes", "20",
+               "--out", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    assert np.load(out / "returns.npz")["q"].shape == (3, 2, 12, 4)
