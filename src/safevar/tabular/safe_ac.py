@@ -13,7 +13,9 @@ A softmax actor ``pi(a|s) = softmax(theta[s] / temperature)`` follows the gradie
 Choices the paper leaves open, and where this differs from the authors' code (REFERENCE.md):
 
 - ``traces=True`` (the 2019 code): accumulating eligibility traces on both critics, decaying by ``gamma * lambda``
-  for Q and by ``gamma_bar`` for sigma, reset at each episode start. ``traces=False``: one-step critics (the 2021
+  for Q and by ``gamma_bar`` for sigma, reset at each episode start. A pair whose two traces have both decayed
+  below ``trace_cutoff`` (1e-12) is dropped, which bounds the work per step (a trace of 1e-12 moves Q by less than
+  1e-10); ``trace_cutoff=0`` keeps every trace to the end of the episode. ``traces=False``: one-step critics (the 2021
   VPAC variant, which also used lambda = 1 so that ``gamma_bar = gamma^2``).
 - Each bootstrap is discounted once. The authors' critic targets multiplied it by gamma twice (an effective
   ``gamma^2`` for Q); that defect is not reproduced.
@@ -58,6 +60,9 @@ class Config:
     episodes: int = arg(2000, "episodes per trial")
     max_steps: int = arg(500, "time limit: an episode is truncated (not terminated) after this many steps")
     traces: bool = arg(True, "accumulating eligibility traces on both critics (false: one-step critics)")
+    trace_cutoff: float = arg(
+        1e-12, "a pair whose Q and sigma traces are both below this is dropped (0 keeps all; its effect is < 1e-10)"
+    )
     variance: str = arg("direct", "variance estimator: direct (sigma, eq. 1) or indirect (M - Q^2)")
     theta_init: float = arg(0.5, "initial actor preference (all equal: a uniform policy)")
     q_init: float = arg(0.5, "initial Q")
@@ -80,6 +85,7 @@ class Config:
             f"variance must be one of {', '.join(VARIANCE_ESTIMATORS)}, got {self.variance!r}",
         )
         check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
+        check(self.trace_cutoff >= 0, f"trace_cutoff must be >= 0, got {self.trace_cutoff}")
 
     @property
     def gamma_bar(self) -> float:
@@ -184,7 +190,7 @@ def train(
             q, second, theta, rng, first, count, config.max_steps,
             *(float(x) for x in (config.gamma, config.gamma_bar, config.critic_lr, config.lr_sigma)),
             *(float(x) for x in (config.lr_theta, config.temperature, config.psi)),
-            float(config.gamma * config.lam), float(config.gamma_bar),
+            float(config.gamma * config.lam), float(config.gamma_bar), float(config.trace_cutoff),
             bool(config.traces), config.variance == "indirect",
             *outs, steps,
         )  # fmt: skip
@@ -197,19 +203,22 @@ def train(
 def _run_trial(
     t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
     q, second, theta, rng, first, count, max_steps,
-    gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, traces, indirect,
+    gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, cutoff, traces, indirect,
     returns, discounted, lengths, frozen_steps, steps,
 ):  # fmt: skip
     S, A = q.shape
-    probs = np.empty(A)
+    q_flat, second_flat = q.reshape(S * A), second.reshape(S * A)  # views of the same tables
+    # pi[s] is kept equal to softmax(theta[s] / temperature): recomputed only when the actor changes theta[s].
+    pi = np.empty((S, A))
+    for state in range(S):
+        softmax_row(theta[state], temperature, pi[state])
     trace_q = np.zeros(S * A)
     trace_s = np.zeros(S * A)
     listed = np.zeros(S * A, np.bool_)
     active = np.empty(S * A, np.int64)  # the pairs with a non-zero trace this episode, in first-visit order
     for ep in range(first, first + count):
         s = sample_start(rng, t, start_cum)
-        softmax_row(theta[s], temperature, probs)
-        a = sample_probs(rng, t, probs)
+        a = sample_probs(rng, t, pi[s])
         ret, disc_ret, discount, n_active, n_frozen, k = 0.0, 0.0, 1.0, 0, 0, 0
         while k < max_steps:
             s2, r = sample_step(rng, t, s, a, next_state, cum_prob, r_mean, r_std)
@@ -222,8 +231,7 @@ def _run_trial(
             done = terminal[s2]
             a2, q_next, second_next = 0, 0.0, 0.0
             if not done:
-                softmax_row(theta[s2], temperature, probs)
-                a2 = sample_probs(rng, t, probs)
+                a2 = sample_probs(rng, t, pi[s2])
                 q_next, second_next = q[s2, a2], second[s2, a2]
             delta = r + gamma * q_next - q[s, a]
             if indirect:
@@ -238,22 +246,30 @@ def _run_trial(
                     n_active += 1
                 trace_q[i] += 1.0
                 trace_s[i] += 1.0
-                for j in range(n_active):
+                j = 0
+                while j < n_active:
                     idx = active[j]
-                    si, ai = idx // A, idx % A
-                    q[si, ai] += lr_q * delta * trace_q[idx]
-                    second[si, ai] += lr_s * delta_s * trace_s[idx]
+                    q_flat[idx] += lr_q * delta * trace_q[idx]
+                    second_flat[idx] += lr_s * delta_s * trace_s[idx]
                     trace_q[idx] *= decay_q
                     trace_s[idx] *= decay_s
+                    if trace_q[idx] < cutoff and trace_s[idx] < cutoff:  # drop it: swap in the last active pair
+                        trace_q[idx] = 0.0
+                        trace_s[idx] = 0.0
+                        listed[idx] = False
+                        n_active -= 1
+                        active[j] = active[n_active]
+                    else:
+                        j += 1
             else:
                 q[s, a] += lr_q * delta
                 second[s, a] += lr_s * delta_s
             variance = second[s, a] - q[s, a] * q[s, a] if indirect else second[s, a]
             step = lr_theta * (q[s, a] - psi * variance)
-            softmax_row(theta[s], temperature, probs)
             for b in range(A):
                 indicator = 1.0 if b == a else 0.0
-                theta[s, b] += step * (indicator - probs[b])
+                theta[s, b] += step * (indicator - pi[s, b])
+            softmax_row(theta[s], temperature, pi[s])
             s, a = s2, a2
             if done:
                 break
@@ -273,14 +289,14 @@ def _run_trial(
 def _train_kernel(
     next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
     q, second, theta, rng, first, count, max_steps,
-    gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, traces, indirect,
+    gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, cutoff, traces, indirect,
     returns, discounted, lengths, frozen_steps, steps,
 ):  # fmt: skip
     for t in prange(q.shape[0]):
         _run_trial(
             t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
             q[t], second[t], theta[t], rng, first, count, max_steps,
-            gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, traces, indirect,
+            gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, cutoff, traces, indirect,
             returns, discounted, lengths, frozen_steps, steps,
         )  # fmt: skip
 
@@ -340,6 +356,9 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                     second += config.lr_sigma * delta_s * trace_s
                     trace_q *= config.gamma * config.lam
                     trace_s *= gamma_bar
+                    negligible = (trace_q < config.trace_cutoff) & (trace_s < config.trace_cutoff)
+                    trace_q[negligible] = 0.0
+                    trace_s[negligible] = 0.0
                 else:
                     q[s, a] += config.critic_lr * delta
                     second[s, a] += config.lr_sigma * delta_s
