@@ -26,7 +26,9 @@ def measure(config: safe_ac.Config, reference: bool = False) -> tuple[int, float
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--reference-episodes", type=int, default=30, help="episodes per trial of the reference run")
+    parser.add_argument(
+        "--reference-episodes", type=int, default=30, help="episodes per trial of the reference run"
+    )
     parser.add_argument("--repeats", type=int, default=3, help="fast-kernel repeats (the best is reported)")
     args = parser.parse_args()
     safe_ac.train(safe_ac.Config(trials=2, episodes=2))  # compile (or load the cache) outside the timing

@@ -26,7 +26,16 @@ SMALL_MAP = "\n".join(
 
 
 def _assert_same(fast: safe_ac.Result, ref: safe_ac.Result) -> None:
-    for name in ("q", "sigma", "theta", "returns", "discounted_returns", "episode_lengths", "frozen_steps", "steps"):
+    for name in (
+        "q",
+        "sigma",
+        "theta",
+        "returns",
+        "discounted_returns",
+        "episode_lengths",
+        "frozen_steps",
+        "steps",
+    ):
         np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
 
 
@@ -39,7 +48,9 @@ def test_fast_kernel_matches_reference_step_for_step(variance, traces):
 
 def test_fast_matches_reference_on_a_custom_map_with_a_time_limit():
     model = build_model(SMALL_MAP, slip_mode="neighbour")
-    config = safe_ac.Config(psi=0.05, trials=2, episodes=30, max_steps=7, lr_theta=0.01, temperature=0.5, seed=11)
+    config = safe_ac.Config(
+        psi=0.05, trials=2, episodes=30, max_steps=7, lr_theta=0.01, temperature=0.5, seed=11
+    )
     fast, ref = safe_ac.train(config, model), safe_ac.train_reference(config, model)
     _assert_same(fast, ref)
     assert fast.episode_lengths.max() == 7  # the time limit truncated some episodes
@@ -97,7 +108,22 @@ def test_paper_setting_psi_reduces_spread_and_frozen_visits(tmp_path):
 
 def test_train_command_writes_the_documented_directory(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["train", "safe-ac", "--psi", "0", "0.1", "--trials", "3", "--episodes", "40", "--out", str(out), "--quiet"])
+    rc = main(
+        [
+            "train",
+            "safe-ac",
+            "--psi",
+            "0",
+            "0.1",
+            "--trials",
+            "3",
+            "--episodes",
+            "40",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     names = {p.name for p in out.iterdir()}
     assert {"config.json", "returns.npz", "summary.json", "learning_curves.png"} <= names

@@ -19,7 +19,11 @@ from safevar import __version__
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("env",), "safevar.experiments.env_info", "show an environment's map and the exact return of a policy"),
     (("train", "safe-ac"), "safevar.experiments.safe_ac_run", "tabular Safe Actor-Critic, one batch per psi"),
-    (("train", "safe-oc"), "safevar.experiments.safe_oc_run", "tabular Safe Option-Critic, one batch per psi"),
+    (
+        ("train", "safe-oc"),
+        "safevar.experiments.safe_oc_run",
+        "tabular Safe Option-Critic, one batch per psi",
+    ),
     (("train", "safe-ppo"), "safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
     (("evaluate",), "safevar.experiments.evaluate_run", "evaluate a saved Safe PPO run: mean, std, CVaR"),
     (("reproduce",), "safevar.experiments.reproduce", "reproduce the paper's figures (fig1, oc, or all)"),

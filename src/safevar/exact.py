@@ -70,6 +70,27 @@ def _solve(matrix: NDArray, rhs: NDArray, what: str) -> NDArray:
     return out
 
 
+def _check_termination(model: TabularModel, P_pi: NDArray) -> None:
+    """With gamma = 1 every live state must reach a terminal state under the policy, or its return is infinite.
+
+    Checked on the graph of the policy's non-zero transitions, since round-off can make a singular system look
+    solvable.
+    """
+    reaches = model.terminal.copy()
+    step = (P_pi > 0) | np.eye(model.n_states, dtype=bool)
+    while True:
+        grown = reaches | (step[:, reaches].any(axis=1))
+        if np.array_equal(grown, reaches):
+            break
+        reaches = grown
+    stuck = np.flatnonzero(~reaches)
+    if len(stuck):
+        raise ValueError(
+            f"with gamma = 1 the return is infinite: the policy can keep going forever from state {int(stuck[0])} "
+            f"(and {len(stuck) - 1} more) without reaching a terminal state (use gamma < 1 or a policy that terminates)"
+        )
+
+
 def evaluate(model: TabularModel, policy: NDArray, gamma: float) -> Evaluation:
     """Exact ``v[S]``, ``q[S, A]``, ``var_v[S]``, ``var_q[S, A]`` and the discounted visitation of ``policy``."""
     policy = _check(model, policy, gamma)
@@ -78,6 +99,8 @@ def evaluate(model: TabularModel, policy: NDArray, gamma: float) -> Evaluation:
     P = model.P * live[None, None, :]  # entering a terminal state ends the return
     P[~live] = 0.0
     P_pi = np.einsum("sa,sat->st", policy, P)
+    if gamma == 1.0:
+        _check_termination(model, np.einsum("sa,sat->st", policy, model.P))
     r = model.expected_reward()
     r[~live] = 0.0
     identity = np.eye(S)

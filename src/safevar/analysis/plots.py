@@ -100,7 +100,9 @@ def policy_arrows(model: TabularModel, policy: np.ndarray, *, ax=None, title: st
             if p < 0.05:
                 continue
             dx, dy = ARROWS[a] * 0.42 * p
-            ax.arrow(j, i, dx, dy, head_width=0.12 * max(p, 0.4), length_includes_head=True, color="navy", lw=0.8)
+            ax.arrow(
+                j, i, dx, dy, head_width=0.12 * max(p, 0.4), length_includes_head=True, color="navy", lw=0.8
+            )
     return ax
 
 

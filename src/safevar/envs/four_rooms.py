@@ -159,7 +159,9 @@ def build_model(
     reward_mean = np.zeros((S, A, S))
     reward_var = np.zeros((S, A, S))
     reward_var[parsed["frozen"]] = frozen_std**2  # every transition that starts in a frozen cell
-    reward_mean[:, :, goal] = goal_reward  # the goal reward replaces the noise on the transition that enters it
+    reward_mean[:, :, goal] = (
+        goal_reward  # the goal reward replaces the noise on the transition that enters it
+    )
     reward_var[:, :, goal] = 0.0
     reward_var[goal] = 0.0
     terminal = np.zeros(S, dtype=bool)
@@ -238,7 +240,9 @@ class FourRoomsEnv(gym.Env):
         render_mode: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
         self.model = build_model(layout, slip, slip_mode, frozen_std, goal_reward)
         self.layout, self.slip, self.slip_mode = layout, slip, slip_mode
         self.render_mode = render_mode
@@ -261,7 +265,10 @@ class FourRoomsEnv(gym.Env):
         if not self.action_space.contains(action):
             raise ValueError(f"action must be in 0..3, got {action!r}")
         s, a = self.s, int(action)
-        k = min(int(np.searchsorted(self._cum[s, a], self.np_random.random(), side="right")), self._cum.shape[2] - 1)
+        k = min(
+            int(np.searchsorted(self._cum[s, a], self.np_random.random(), side="right")),
+            self._cum.shape[2] - 1,
+        )
         nxt = int(self._next[s, a, k])
         reward = float(self._mean[s, a, k])
         if self._std[s, a, k] > 0:

@@ -89,7 +89,9 @@ class TabularModel:
                 std[s, a, :k] = np.sqrt(self.reward_var[s, a, succ])
         start_cum = np.cumsum(self.start)
         start_cum[np.flatnonzero(self.start > 0)[-1] :] = 1.0
-        return SparseModel(next_state, cum_prob, mean, std, self.terminal.copy(), start_cum, self.frozen.copy())
+        return SparseModel(
+            next_state, cum_prob, mean, std, self.terminal.copy(), start_cum, self.frozen.copy()
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,7 +126,9 @@ def from_toy_text(env) -> TabularModel:
         )
     table = getattr(base, "P", None)
     if not isinstance(table, dict):
-        raise ValueError(f"{_env_name(env)} has no toy_text transition table P; it cannot be turned into a model")
+        raise ValueError(
+            f"{_env_name(env)} has no toy_text transition table P; it cannot be turned into a model"
+        )
     S, A = int(base.observation_space.n), int(base.action_space.n)
     P = np.zeros((S, A, S))
     first = np.zeros((S, A, S))

@@ -18,7 +18,9 @@ from safevar.io import save_figure, write_json
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_env_arguments(parser)
-    parser.add_argument("--gamma", type=float, default=0.99, help="discount of the exact evaluation (default 0.99)")
+    parser.add_argument(
+        "--gamma", type=float, default=0.99, help="discount of the exact evaluation (default 0.99)"
+    )
     parser.add_argument("--out", help="directory for env.png and env.json (default: print only)")
 
 
@@ -67,7 +69,9 @@ def run(args: argparse.Namespace) -> int:
                 title=f"Uniform policy: exact visitation, return {start.mean:.2f} ± {start.std:.2f}",
             )
             save_figure(fig, out / "env.png")
-        print(f"wrote {out / 'env.json'}" + (f" and {out / 'env.png'}" if model.grid_shape is not None else ""))
+        print(
+            f"wrote {out / 'env.json'}" + (f" and {out / 'env.png'}" if model.grid_shape is not None else "")
+        )
     return 0
 
 

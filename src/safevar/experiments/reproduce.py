@@ -22,8 +22,12 @@ TARGETS = ("fig1", "oc", "all")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("target", nargs="?", default="all", choices=TARGETS, help="what to reproduce (default all)")
-    parser.add_argument("--out", default="results/reproduce", help="output directory (default results/reproduce)")
+    parser.add_argument(
+        "target", nargs="?", default="all", choices=TARGETS, help="what to reproduce (default all)"
+    )
+    parser.add_argument(
+        "--out", default="results/reproduce", help="output directory (default results/reproduce)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

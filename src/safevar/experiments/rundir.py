@@ -49,13 +49,23 @@ def staged_run(out: str | os.PathLike, overwrite: bool = False) -> Iterator[Path
 
 def add_env_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("environment")
-    group.add_argument("--env", default=ENV_ID, help=f"Gymnasium id of a discrete environment (default: {ENV_ID})")
-    group.add_argument("--layout", metavar="FILE", help="ASCII map file for safevar/FourRooms-v0 (see README)")
-    group.add_argument("--slip", type=float, help="FourRooms: probability that a move goes astray (default 0.2)")
     group.add_argument(
-        "--slip-mode", choices=("action", "neighbour"), help="FourRooms: how a move goes astray (default action)"
+        "--env", default=ENV_ID, help=f"Gymnasium id of a discrete environment (default: {ENV_ID})"
     )
-    group.add_argument("--frozen-std", type=float, help="FourRooms: std of the frozen cells' reward (default 8)")
+    group.add_argument(
+        "--layout", metavar="FILE", help="ASCII map file for safevar/FourRooms-v0 (see README)"
+    )
+    group.add_argument(
+        "--slip", type=float, help="FourRooms: probability that a move goes astray (default 0.2)"
+    )
+    group.add_argument(
+        "--slip-mode",
+        choices=("action", "neighbour"),
+        help="FourRooms: how a move goes astray (default action)",
+    )
+    group.add_argument(
+        "--frozen-std", type=float, help="FourRooms: std of the frozen cells' reward (default 8)"
+    )
 
 
 def env_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:

@@ -34,11 +34,17 @@ TEST_EPISODES = 100
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--psi", type=float, nargs="+", default=list(PAPER_PSIS), help="psi values, one batch each (default 0 0.05 0.1)"
+        "--psi",
+        type=float,
+        nargs="+",
+        default=list(PAPER_PSIS),
+        help="psi values, one batch each (default 0 0.05 0.1)",
     )
     parser.add_argument("--out", default="runs/safe-ac", help="run directory (default runs/safe-ac)")
     parser.add_argument("--overwrite", action="store_true", help="replace a run directory that holds results")
-    parser.add_argument("--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial")
+    parser.add_argument(
+        "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     add_env_arguments(parser)
     add_config_arguments(parser, safe_ac.Config, exclude=("psi",), group_title="Safe AC config")
@@ -46,7 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     base = config_from_args(safe_ac.Config, args, exclude=("psi",))
-    configs = [dataclasses.replace(base, psi=float(p)) for p in args.psi]  # validates every psi before any work
+    configs = [
+        dataclasses.replace(base, psi=float(p)) for p in args.psi
+    ]  # validates every psi before any work
     if args.test_episodes < 1:
         raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
     model, env_kwargs = model_from_args(args)
@@ -85,7 +93,12 @@ def run_sweep(
         for config in configs:
             result = safe_ac.train(config, model, progress=progress)
             rollouts = sample_rollouts(
-                model, result.policy, test_episodes, seed=config.seed, gamma=config.gamma, max_steps=config.max_steps
+                model,
+                result.policy,
+                test_episodes,
+                seed=config.seed,
+                gamma=config.gamma,
+                max_steps=config.max_steps,
             )
             runs.append(summarise(result, rollouts))
             results.append((result, rollouts))
@@ -162,7 +175,10 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
     for result, _ in {id(p): p for p in (ordered[0], ordered[-1])}.values():
         fig, ax = plt.subplots(figsize=(6, 6))
         plots.policy_arrows(
-            model, result.policy[0], ax=ax, title=f"Policy of trial 0, {psi_label(result.config.psi)} (frozen in red)"
+            model,
+            result.policy[0],
+            ax=ax,
+            title=f"Policy of trial 0, {psi_label(result.config.psi)} (frozen in red)",
         )
         save_figure(fig, out / f"policy_{psi_slug(result.config.psi)}.png")
     vmax = max(float(ro.visits.sum(axis=0).max()) for _, ro in results)

@@ -21,10 +21,16 @@ def td_error(r_t: ArrayLike, discount_t: ArrayLike, v_t: ArrayLike, v_tm1: Array
     ``discount_t`` is ``gamma`` on a continuing step, ``0`` on a terminal one (no bootstrap); on a truncated step it
     stays ``gamma`` and ``v_t`` is the value of the state where the time limit cut the episode.
     """
-    return np.asarray(r_t, float) + np.asarray(discount_t, float) * np.asarray(v_t, float) - np.asarray(v_tm1, float)
+    return (
+        np.asarray(r_t, float)
+        + np.asarray(discount_t, float) * np.asarray(v_t, float)
+        - np.asarray(v_tm1, float)
+    )
 
 
-def variance_td_target(delta_t: ArrayLike, discount_bar_t: ArrayLike, sigma_t: ArrayLike) -> NDArray[np.float64]:
+def variance_td_target(
+    delta_t: ArrayLike, discount_bar_t: ArrayLike, sigma_t: ArrayLike
+) -> NDArray[np.float64]:
     """Direct-variance TD target ``delta_t^2 + gamma_bar_t * sigma_t`` (paper eq. 1 and 4).
 
     ``discount_bar_t`` is ``gamma_bar = (gamma * lambda)^2`` on a continuing step and ``0`` on a terminal one. Its
@@ -35,13 +41,17 @@ def variance_td_target(delta_t: ArrayLike, discount_bar_t: ArrayLike, sigma_t: A
 
 
 def _next_values(values: NDArray, next_values: ArrayLike | None, ends: NDArray | None) -> NDArray:
-    """``V(S_{t+1})`` for every step: ``values[1:]``, except where an episode ended and ``next_values`` says better."""
+    """``V(S_{t+1})`` for every step: ``values[1:]``, except where an episode ended inside the rollout.
+
+    There ``values[t + 1]`` belongs to the next episode, so the bootstrap is ``next_values[t]`` when given and 0
+    otherwise (the same rule as :func:`discounted_returns`).
+    """
     nxt = values[1:].copy()
-    if next_values is not None:
-        next_values = np.asarray(next_values, float)
-        if ends is None:
-            raise ValueError("next_values needs ends: it only replaces values where an episode ended")
-        nxt = np.where(ends, next_values, nxt)
+    if next_values is not None and ends is None:
+        raise ValueError("next_values needs ends: it only replaces values where an episode ended")
+    if ends is not None:
+        replacement = 0.0 if next_values is None else np.asarray(next_values, float)
+        nxt = np.where(ends, replacement, nxt)
     return nxt
 
 
@@ -67,7 +77,8 @@ def gae(
         ends: optional ``[T, ...]`` bool, True where an episode ended at step t (terminated or truncated) inside the
             rollout: the accumulation never crosses an episode boundary.
         next_values: optional ``[T, ...]`` ``V`` of the state an ended episode reached (for a truncation, the value
-            of the final observation, which bootstraps it); used only where ``ends`` is True.
+            of the final observation, which bootstraps it); used only where ``ends`` is True. Without it an ended
+            step bootstraps from 0.
 
     Returns:
         ``[T, ...]`` advantages.
@@ -76,7 +87,9 @@ def gae(
     discounts = np.broadcast_to(np.asarray(discounts, float), rewards.shape)
     values = np.asarray(values, float)
     if values.shape[0] != rewards.shape[0] + 1:
-        raise ValueError(f"values must be one step longer than rewards: {values.shape[0]} vs {rewards.shape[0]}")
+        raise ValueError(
+            f"values must be one step longer than rewards: {values.shape[0]} vs {rewards.shape[0]}"
+        )
     ends_arr = None if ends is None else np.broadcast_to(np.asarray(ends, bool), rewards.shape)
     nxt = _next_values(values, next_values, ends_arr)
     deltas = rewards + discounts * nxt - values[:-1]

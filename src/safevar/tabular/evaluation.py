@@ -42,7 +42,9 @@ def sample_rollouts(
     """Sample ``episodes`` trajectories from each of ``policies[trials, S, A]`` on ``model``."""
     policies = np.ascontiguousarray(policies, dtype=float)
     if policies.ndim != 3 or policies.shape[1:] != (model.n_states, model.n_actions):
-        raise ValueError(f"policies must be [trials, {model.n_states}, {model.n_actions}], got {policies.shape}")
+        raise ValueError(
+            f"policies must be [trials, {model.n_states}, {model.n_actions}], got {policies.shape}"
+        )
     sp = model.sparse()
     trials = policies.shape[0]
     visits = np.zeros((trials, model.n_states), np.int64)
@@ -82,7 +84,9 @@ def _rollout_kernel(
             lengths[t, ep] = k
 
 
-def sample_trajectory(model: TabularModel, policy: NDArray, *, seed: int = 0, max_steps: int = 500) -> list[int]:
+def sample_trajectory(
+    model: TabularModel, policy: NDArray, *, seed: int = 0, max_steps: int = 500
+) -> list[int]:
     """One trajectory of states (start to end) from ``policy[S, A]``, for drawing on the map."""
     rng = np.random.default_rng(seed)
     s = int(rng.choice(model.n_states, p=model.start))

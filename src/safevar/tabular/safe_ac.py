@@ -52,16 +52,21 @@ class Config:
     psi: float = arg(0.0, "variance penalty psi >= 0 (0 is the risk-neutral actor-critic)")
     gamma: float = arg(0.99, "discount factor in [0, 1]")
     lam: float = arg(0.6, "trace decay lambda in [0, 1]; also sets gamma_bar = (gamma * lambda)^2")
-    lr_critic: float | None = arg(None, "step size of Q; unset: the paper's 0.05 for psi = 0 and 0.1 for psi > 0")
+    lr_critic: float | None = arg(
+        None, "step size of Q; unset: the paper's 0.05 for psi = 0 and 0.1 for psi > 0"
+    )
     lr_sigma: float = arg(0.02, "step size of the variance critic (or of M for the indirect estimator)")
-    lr_theta: float = arg(0.001, "step size of the actor; 0 keeps the initial (uniform) policy: policy evaluation")
+    lr_theta: float = arg(
+        0.001, "step size of the actor; 0 keeps the initial (uniform) policy: policy evaluation"
+    )
     temperature: float = arg(0.05, "softmax temperature of the actor (> 0)")
     trials: int = arg(50, "independent trials, run together in one compiled batch")
     episodes: int = arg(2000, "episodes per trial")
     max_steps: int = arg(500, "time limit: an episode is truncated (not terminated) after this many steps")
     traces: bool = arg(True, "accumulating eligibility traces on both critics (false: one-step critics)")
     trace_cutoff: float = arg(
-        1e-12, "a pair whose Q and sigma traces are both below this is dropped (0 keeps all; its effect is < 1e-10)"
+        1e-12,
+        "a pair whose Q and sigma traces are both below this is dropped (0 keeps all; its effect is < 1e-10)",
     )
     variance: str = arg("direct", "variance estimator: direct (sigma, eq. 1) or indirect (M - Q^2)")
     theta_init: float = arg(0.5, "initial actor preference (all equal: a uniform policy)")
@@ -253,7 +258,9 @@ def _run_trial(
                     second_flat[idx] += lr_s * delta_s * trace_s[idx]
                     trace_q[idx] *= decay_q
                     trace_s[idx] *= decay_s
-                    if trace_q[idx] < cutoff and trace_s[idx] < cutoff:  # drop it: swap in the last active pair
+                    if (
+                        trace_q[idx] < cutoff and trace_s[idx] < cutoff
+                    ):  # drop it: swap in the last active pair
                         trace_q[idx] = 0.0
                         trace_s[idx] = 0.0
                         listed[idx] = False
@@ -323,7 +330,7 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
         q, second, theta = q_all[t], second_all[t], theta_all[t]
         probs = np.empty(A)
 
-        def act(state: int) -> int:
+        def act(state: int, theta=theta, probs=probs, t=t) -> int:
             softmax_row(theta[state], temperature, probs)
             return sample_probs(rng, t, probs)
 
