@@ -311,3 +311,9 @@ def test_unknown_ids_and_model_passthrough():
     made = make_model(ENV_ID, slip=0.0, slip_mode="neighbour")
     np.testing.assert_array_equal(made.P, build_model(slip=0.0, slip_mode="neighbour").P)
     assert make_model("FrozenLake-v1", map_name="8x8").n_states == 64
+
+
+def test_taxi_with_a_fickle_passenger_is_refused():
+    """Its destination changes inside step(), outside the table P: a model built from P would be wrong."""
+    with pytest.raises(ValueError, match="fickle_passenger"):
+        make_model("Taxi-v4", fickle_passenger=True)

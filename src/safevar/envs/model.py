@@ -129,6 +129,8 @@ def from_toy_text(env) -> TabularModel:
         raise ValueError(
             f"{_env_name(env)} has no toy_text transition table P; it cannot be turned into a model"
         )
+    if getattr(base, "fickle_passenger", False):
+        raise ValueError(f"{_env_name(env)} with fickle_passenger changes its dynamics outside its table P")
     S, A = int(base.observation_space.n), int(base.action_space.n)
     P = np.zeros((S, A, S))
     first = np.zeros((S, A, S))
