@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from safevar.envs.model import TabularModel
 
@@ -58,8 +59,11 @@ def _check(model: TabularModel, policy: NDArray, gamma: float) -> NDArray[np.flo
 
 
 def _solve(matrix: NDArray, rhs: NDArray, what: str) -> NDArray:
+    # One BLAS thread: these systems are small, and OpenBLAS's threads only contend (measured: a 416-state solve
+    # took 15 times longer with two threads on a busy two-core machine than with one).
     try:
-        out = np.linalg.solve(matrix, rhs)
+        with threadpool_limits(limits=1, user_api="blas"):
+            out = np.linalg.solve(matrix, rhs)
     except np.linalg.LinAlgError:
         out = None
     if out is None or not np.all(np.isfinite(out)):
@@ -91,8 +95,11 @@ def _check_termination(model: TabularModel, P_pi: NDArray) -> None:
         )
 
 
-def evaluate(model: TabularModel, policy: NDArray, gamma: float) -> Evaluation:
-    """Exact ``v[S]``, ``q[S, A]``, ``var_v[S]``, ``var_q[S, A]`` and the discounted visitation of ``policy``."""
+def evaluate(model: TabularModel, policy: NDArray, gamma: float, *, visitation: bool = True) -> Evaluation:
+    """Exact ``v[S]``, ``q[S, A]``, ``var_v[S]``, ``var_q[S, A]`` and the discounted visitation of ``policy``.
+
+    ``visitation=False`` skips the third linear solve; ``Evaluation.visitation`` is then all NaN.
+    """
     policy = _check(model, policy, gamma)
     S = model.n_states
     live = ~model.terminal
@@ -116,14 +123,17 @@ def evaluate(model: TabularModel, policy: NDArray, gamma: float) -> Evaluation:
     var_q = local + gamma**2 * np.einsum("sat,t->sa", P, var_v)
     var_q[~live] = 0.0
     var_v, var_q = np.maximum(var_v, 0.0), np.maximum(var_q, 0.0)  # round-off only
-    occupancy = _solve((identity - gamma * P_pi).T, model.start, "state visitation")
-    visitation = occupancy / occupancy.sum()
-    return Evaluation(v=v, q=q, var_v=var_v, var_q=var_q, visitation=visitation, gamma=float(gamma))
+    if visitation:
+        occupancy = _solve((identity - gamma * P_pi).T, model.start, "state visitation")
+        visits = occupancy / occupancy.sum()
+    else:
+        visits = np.full(S, np.nan)
+    return Evaluation(v=v, q=q, var_v=var_v, var_q=var_q, visitation=visits, gamma=float(gamma))
 
 
 def start_return(model: TabularModel, policy: NDArray, gamma: float) -> StartReturn:
     """Mean and variance of the return from the start distribution (law of total variance over start states)."""
-    ev = evaluate(model, policy, gamma)
+    ev = evaluate(model, policy, gamma, visitation=False)
     mean = float(model.start @ ev.v)
     second = float(model.start @ (ev.var_v + ev.v**2))
     return StartReturn(mean=mean, var=max(second - mean**2, 0.0))

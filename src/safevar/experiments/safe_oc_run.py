@@ -1,0 +1,289 @@
+"""``safevar train safe-oc``: one batch of trials per psi, written to a run directory (as ``train safe-ac``).
+
+``--psi`` takes several values, one batch each; a value is a number (the same psi for every option) or one number per
+option joined by commas (``--psi 0 0.01 0,0,0.02,0.02``).
+
+Files in ``DIR/``:
+- ``config.json``: the algorithm, its config (``psi`` as the list of values run), the environment and its kwargs.
+- ``returns.npz``: ``psi [P, W]`` (per option), ``returns``, ``discounted_returns``, ``abs_td_errors``,
+  ``option_switches``, ``episode_lengths``, ``frozen_steps`` ``[P, trials, episodes]``; the final tables ``theta``,
+  ``q_u``, ``sigma``, ``intra_policy`` ``[P, trials, S, W, A]`` and ``nu``, ``kappa``, ``q_omega``, ``termination``,
+  ``option_policy`` ``[P, trials, S, W]``; the test phase's ``test_visits [P, trials, S]``,
+  ``test_trajectory_states`` and ``test_trajectory_options`` ``[P, trials, max_steps + 1]`` (-1 after the end).
+- ``summary.json``: ``{"runs": [...]}``, one entry per psi (fields in :func:`summarise`).
+- ``fig2_visitation.png`` (test-phase visit counts, one heatmap per psi), ``fig4_learning_curves.png`` (return and
+  sum of |TD errors| per episode), ``fig5_trajectories.png`` (one sampled trajectory per psi coloured by option),
+  ``terminations_<psi>.png`` (beta of each option on the map, trial 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safevar import __version__, exact
+from safevar.analysis.metrics import across_trial_std, window_mean
+from safevar.config import add_config_arguments, config_from_args, config_to_dict
+from safevar.envs import ENV_ID
+from safevar.envs.model import TabularModel, make_model
+from safevar.experiments.rundir import add_env_arguments, model_from_args, staged_run
+from safevar.io import save_figure, write_json, write_npz
+from safevar.tabular import safe_oc
+
+PAPER_PSIS = (0.0, 0.01)
+TEST_EPISODES = 100
+
+
+def parse_psi(text: str) -> float | tuple[float, ...]:
+    """``"0.1"`` -> 0.1; ``"0,0,0.1,0.1"`` -> one value per option."""
+    try:
+        values = tuple(float(x) for x in str(text).split(","))
+    except ValueError:
+        raise ValueError(f"--psi {text!r}: expected a number or numbers joined by commas") from None
+    return values[0] if len(values) == 1 else values
+
+
+def psi_label(psi: float | tuple[float, ...]) -> str:
+    return "psi=" + (",".join(f"{p:g}" for p in psi) if isinstance(psi, tuple) else f"{psi:g}")
+
+
+def psi_slug(psi: float | tuple[float, ...]) -> str:
+    text = "_".join(f"{p:g}" for p in psi) if isinstance(psi, tuple) else f"{psi:g}"
+    return "psi" + text.replace(".", "p")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--psi",
+        nargs="+",
+        default=[str(p) for p in PAPER_PSIS],
+        help="psi values, one batch each; a value is a number or one number per option joined by commas "
+        "(default 0 0.01)",
+    )
+    parser.add_argument("--out", default="runs/safe-oc", help="run directory (default runs/safe-oc)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a run directory that holds results")
+    parser.add_argument(
+        "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_env_arguments(parser)
+    add_config_arguments(parser, safe_oc.Config, exclude=("psi",), group_title="Safe OC config")
+
+
+def run(args: argparse.Namespace) -> int:
+    psis = [parse_psi(p) for p in args.psi]
+    base = config_from_args(safe_oc.Config, args, psi=psis[0])  # --psi is ours, not the config's list
+    configs = [dataclasses.replace(base, psi=p) for p in psis]  # validates every psi before any work
+    if args.test_episodes < 1:
+        raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
+    model, env_kwargs = model_from_args(args)
+    summary = run_sweep(
+        configs, model, Path(args.out), env=args.env, env_kwargs=env_kwargs, overwrite=args.overwrite,
+        test_episodes=args.test_episodes, progress=not args.quiet,
+    )  # fmt: skip
+    print_summary(summary, Path(args.out))
+    return 0
+
+
+def reproduce_oc(out_dir: str | Path, progress: bool = True, overwrite: bool = False) -> dict:
+    """The paper's Safe OC setting: Four Rooms, 4 options, psi 0 and 0.01, 100 trials of the default config."""
+    out = Path(out_dir)
+    configs = [safe_oc.Config(psi=psi) for psi in PAPER_PSIS]
+    summary = run_sweep(configs, make_model(ENV_ID), out, env=ENV_ID, overwrite=overwrite, progress=progress)
+    print_summary(summary, out)
+    return summary
+
+
+def run_sweep(
+    configs: list[safe_oc.Config],
+    model: TabularModel,
+    out: Path,
+    *,
+    env: str = safe_oc.DEFAULT_ENV,
+    env_kwargs: dict[str, Any] | None = None,
+    overwrite: bool = False,
+    test_episodes: int = TEST_EPISODES,
+    progress: bool = True,
+) -> dict:
+    """Train every config, measure, and write the run directory; returns the summary."""
+    env_kwargs = env_kwargs or {}
+    with staged_run(out, overwrite) as stage:
+        write_json(
+            stage / "config.json",
+            {
+                "algorithm": "safe-oc",
+                "safevar_version": __version__,
+                "env": env,
+                "env_kwargs": env_kwargs,
+                "config": {**config_to_dict(configs[0]), "psi": [config_to_dict(c)["psi"] for c in configs]},
+                "test_episodes": test_episodes,
+            },
+        )
+        results, runs = [], []
+        for config in configs:
+            result = safe_oc.train(config, model, progress=progress)
+            rollouts = safe_oc.sample_rollouts(result, test_episodes)
+            runs.append(summarise(result, rollouts))
+            results.append((result, rollouts))
+        stack = lambda name: np.stack([getattr(r, name) for r, _ in results])  # noqa: E731
+        write_npz(
+            stage / "returns.npz",
+            psi=np.stack([c.psi_per_option for c in configs]),
+            **{
+                name: stack(name)
+                for name in (
+                    "returns",
+                    "discounted_returns",
+                    "abs_td_errors",
+                    "option_switches",
+                    "episode_lengths",
+                    "frozen_steps",
+                    "theta",
+                    "nu",
+                    "kappa",
+                    "q_u",
+                    "q_omega",
+                    "sigma",
+                    "intra_policy",
+                    "termination",
+                    "option_policy",
+                )
+            },  # fmt: skip
+            test_visits=np.stack([ro.visits for _, ro in results]),
+            test_trajectory_states=np.stack([ro.trajectory_states for _, ro in results]),
+            test_trajectory_options=np.stack([ro.trajectory_options for _, ro in results]),
+        )
+        summary = {"algorithm": "safe-oc", "env": env, "runs": runs}
+        write_json(stage / "summary.json", summary)
+        draw_figures(stage, model, results)
+    return summary
+
+
+def exact_start_returns(result: safe_oc.Result) -> tuple[np.ndarray, np.ndarray]:
+    """Per trial: exact mean and std of the discounted start return of the final options.
+
+    The options induce a flat policy ``pi(a|s, w)`` on the MDP over ``z = (s, w)`` of
+    :func:`safevar.tabular.safe_oc.option_model` (transitions include each option's termination and the policy over
+    options' choice), which is Markov in ``z``; :func:`safevar.exact.start_return` solves it exactly.
+    NaN where no finite figure exists (gamma = 1 and options that may never terminate).
+    """
+    means, stds = [], []
+    for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True):
+        try:
+            sr = exact.start_return(safe_oc.option_model(result.model, beta, mu), safe_oc.flat_policy(pi),
+                                    result.config.gamma)  # fmt: skip
+            means.append(sr.mean)
+            stds.append(sr.std)
+        except ValueError:
+            means.append(float("nan"))
+            stds.append(float("nan"))
+    return np.array(means), np.array(stds)
+
+
+def summarise(result: safe_oc.Result, rollouts: safe_oc.Rollouts) -> dict:
+    """One summary.json entry: the fields of safe-ac's (last 100 training episodes, test-phase frozen fraction,
+    exact start return of each trial's final options averaged over trials) plus the option statistics."""
+    config = result.config
+    exact_mean, exact_std = exact_start_returns(result)
+    return {
+        "psi": config_to_dict(config)["psi"],
+        "trials": config.trials,
+        "episodes": config.episodes,
+        "mean_return_last100": window_mean(result.returns),
+        "across_trial_std_last100": across_trial_std(result.returns),
+        "mean_discounted_return_last100": window_mean(result.discounted_returns),
+        "across_trial_std_discounted_last100": across_trial_std(result.discounted_returns),
+        "frozen_visit_fraction": float(rollouts.frozen_visit_fraction.mean()),
+        "exact_start_return_mean": float(np.mean(exact_mean)),
+        "exact_start_return_std": float(np.mean(exact_std)),
+        "transitions": int(result.steps.sum()),
+        "seconds": round(result.seconds, 4),
+        "option_switches_per_episode": window_mean(result.option_switches),
+        "test_option_switches_per_episode": float(rollouts.option_switches.mean()),
+        "test_mean_discounted_return": float(rollouts.discounted_returns.mean()),
+        "options": config.options,
+        "policy_over_options": config.policy_over_options,
+        "mean_episode_length_last100": window_mean(result.episode_lengths),
+        "mean_abs_td_last100": window_mean(result.abs_td_errors),
+    }
+
+
+def draw_figures(out: Path, model: TabularModel, results: list) -> None:
+    import matplotlib.pyplot as plt
+
+    from safevar.analysis import option_plots, plots
+
+    trials, episodes = results[0][0].returns.shape
+    smoothing = max(1, episodes // 50)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    plots.learning_curves(
+        {psi_label(r.config.psi): r.discounted_returns for r, _ in results}, ax=axes[0],
+        title=f"Safe Option-Critic: discounted return ({trials} trials)", ylabel="discounted return",
+        smoothing=smoothing,
+    )  # fmt: skip
+    plots.learning_curves(
+        {psi_label(r.config.psi): r.abs_td_errors for r, _ in results}, ax=axes[1],
+        title="Sum of absolute TD errors per episode", ylabel="sum of |TD error|", smoothing=smoothing,
+    )  # fmt: skip
+    save_figure(fig, out / "fig4_learning_curves.png")
+    if model.grid_shape is None:
+        return
+    n = len(results)
+    vmax = max(float(ro.visits.sum(axis=0).max()) for _, ro in results)
+    fig, axes = plt.subplots(1, n, figsize=(7.5 * n, 6), squeeze=False)
+    for ax, (result, rollouts) in zip(axes[0], results, strict=True):
+        plots.state_heatmap(
+            model, rollouts.visits.sum(axis=0), ax=ax, vmax=vmax, label=f"visits ({trials} trials)",
+            title=f"Test-phase visits, {psi_label(result.config.psi)}\nfrozen fraction "
+            f"{rollouts.frozen_visit_fraction.mean():.3f} (frozen outlined)",
+        )  # fmt: skip
+    save_figure(fig, out / "fig2_visitation.png")
+    fig, axes = plt.subplots(1, n, figsize=(6 * n, 6), squeeze=False)
+    for ax, (result, rollouts) in zip(axes[0], results, strict=True):
+        option_plots.option_trajectory(
+            model, rollouts.trajectory_states[0], rollouts.trajectory_options[0], ax=ax,
+            title=f"Trajectory of trial 0, {psi_label(result.config.psi)}",
+        )  # fmt: skip
+    save_figure(fig, out / "fig5_trajectories.png")
+    for result, _ in results:
+        W = result.config.options
+        fig, axes = plt.subplots(1, W, figsize=(5.5 * W, 5), squeeze=False)
+        for w, ax in enumerate(axes[0]):
+            option_plots.termination_map(
+                model,
+                result.termination[0],
+                w,
+                ax=ax,
+                title=f"beta of option {w}, {psi_label(result.config.psi)}",
+            )
+        save_figure(fig, out / f"terminations_{psi_slug(result.config.psi)}.png")
+
+
+def print_summary(summary: dict, out: Path, file=None) -> None:
+    file = sys.stdout if file is None else file  # looked up per call: sys.stdout may have been replaced
+    print(f"{summary['algorithm']} on {summary['env']} -> {out}", file=file)
+    print(
+        f"{'psi':>12} {'mean R':>8} {'std R':>7} {'mean G':>8} {'std G':>7} {'frozen':>7} {'exact G':>8} {'±':>6} "
+        f"{'switches':>8}",
+        file=file,
+    )
+    for r in summary["runs"]:
+        psi = ",".join(f"{p:g}" for p in r["psi"]) if isinstance(r["psi"], list) else f"{r['psi']:g}"
+        print(
+            f"{psi:>12} {r['mean_return_last100']:>8.2f} {r['across_trial_std_last100']:>7.2f} "
+            f"{r['mean_discounted_return_last100']:>8.2f} {r['across_trial_std_discounted_last100']:>7.2f} "
+            f"{r['frozen_visit_fraction']:>7.3f} {r['exact_start_return_mean']:>8.2f} "
+            f"{r['exact_start_return_std']:>6.2f} {r['option_switches_per_episode']:>8.2f}",
+            file=file,
+        )
+    print(
+        "R: return, G: discounted return, last 100 episodes; std across trials; frozen: test-phase fraction of steps "
+        "in frozen cells; exact: start-state discounted return of the final options (mean, std); switches: changes "
+        "of the active option per episode",
+        file=file,
+    )

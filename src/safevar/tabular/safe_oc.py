@@ -1,0 +1,737 @@
+"""Tabular Safe Option-Critic (paper section 4, equations 4-7), built on the Option-Critic of Bacon et al. (2017).
+
+``W`` options, each with a softmax intra-option policy ``pi(a|s, w) = softmax(theta[s, w] / temperature)`` and a
+sigmoid termination ``beta(s, w) = sigmoid(nu[s, w])``, and a policy over options ``mu(w|s)``. Everything is a table
+over the augmented state ``z = (s, w)``.
+
+Critics (one step, updated every transition ``s, w, a -> r, s'``):
+
+- ``U(s', w) = (1 - beta(s', w)) Q_Omega(s', w) + beta(s', w) V(s')``, the value of arriving in ``s'`` with ``w``.
+- Intra-option Q-learning: ``Q_Omega(s, w)`` and ``Q_U(s, w, a)`` move toward ``r + gamma * U(s', w)``.
+- Variance critic (eq. 4): ``sigma(s, w, a)`` moves toward ``delta_t^2 + gamma_bar * U_sigma(s', w)`` with
+  ``U_sigma(s', w) = (1 - beta(s', w)) sigma_Omega(s', w) + beta(s', w) sigma_V(s')``,
+  ``sigma_Omega(s, w) = sum_a pi(a|s, w) sigma(s, w, a)``, ``sigma_V(s) = sum_w mu(w|s) sigma_Omega(s, w)`` and
+  ``gamma_bar = (gamma * lambda)^2``. ``delta_t`` is, by default (``variance_td="critic"``), the critic's own
+  TD error ``r + gamma U(s', w) - Q_U(s, w, a)``: the fixed point is then the variance the environment (reward
+  noise, slips, option terminations' expectation) adds, not the agent's own random choice of the next option and
+  action. ``variance_td="sampled"`` uses ``r + gamma Q_U(s', w', a') - Q_U(s, w, a)`` with the option and action
+  actually taken next; its fixed point is the full variance of the return given ``(s, w, a)`` (Sherstan et al.
+  2018, lambda = 1). Both fixed points are checked against linear solves in the tests. The default was chosen
+  because the sampled error also charges, early in learning, the gap between tried and untried actions' values
+  as "variance", and with psi > 0 the agent then learns to avoid the well-explored states near the goal.
+- ``V(s) = sum_w mu(w|s) Q_Omega(s, w)`` with the learned policy over options (``softmax-kappa``, the paper's eq. 7),
+  and ``V(s) = max_w Q_Omega(s, w)`` with the original Option-Critic's ``softmax-q`` / ``egreedy-q`` (as its code).
+
+Actors (in this order, after the critics):
+
+- Intra-option (eq. 5): ``theta[s, w, b] += lr_intra * c * (1[b = a] - pi(b|s, w))`` with
+  ``c = Q_U(s, w, a) - psi_w sigma(s, w, a)``, minus the baseline ``Q_Omega(s, w) - psi_w sigma_Omega(s, w)`` when
+  ``baseline`` is on (it does not change the expected gradient and removes most of its noise). As in Safe AC and in
+  the authors' code, the step is the gradient with respect to the logits ``theta / temperature``: it carries no
+  ``1 / temperature`` factor.
+- Termination (eq. 6), at ``(s', w)`` for the option that was running when ``s'`` was entered:
+  ``nu[s', w] -= lr_term * beta (1 - beta) * (A_Q(s', w) - psi_w A_sigma(s', w) + deliberation_cost)`` with
+  ``A_Q = Q_Omega(s', w) - V(s')`` and ``A_sigma = sigma_Omega(s', w) - sigma_V(s')``. The deliberation cost
+  (Harb et al. 2018) enters the termination gradient only; the critics are not charged for it.
+- Policy over options (eq. 7, ``softmax-kappa`` only), ``mu = softmax(kappa[s] / option_temperature)``:
+  ``kappa[s', b] += lr_kappa * beta(s', w) * mu(b|s') * (X_b - sum_w' mu(w'|s') X_w')`` with
+  ``X_w' = Q_Omega(s', w') - psi_w' sigma_Omega(s', w')``: the all-options form of eq. 7, again in logits.
+
+``psi`` is a number or one value per option (the paper's future work): ``psi_w`` weighs ``sigma`` in every update
+that concerns option ``w``.
+
+Per step (Bacon et al.'s order): sample ``s', r``; unless ``s'`` is terminal, terminate ``w`` with probability
+``beta(s', w)`` and then draw ``w' ~ mu(.|s')`` (``w' = w`` otherwise), draw ``a' ~ pi(.|s', w')``; update the
+critics; then the intra-option, termination and option-policy gradients. Every target, advantage and TD error of a
+step is computed from the tables as they were before that step's updates, except that the intra-option actor uses
+the freshly updated ``Q_U(s, w, a)``, ``sigma(s, w, a)`` and ``Q_Omega(s, w)`` (as Safe AC). Entering a terminal
+state ends the bootstrap; the time limit (``max_steps``) truncates: its last target still bootstraps from ``s'``.
+
+Defaults: the Option-Critic tabular four-rooms settings where they work here (4 options, gamma 0.99, lr_term 0.25,
+all tables start at zero, 100 trials), and these changes, chosen by small sweeps (40 trials each) so that psi = 0
+learns the task and the paper's effect shows in a run of seconds: lr_critic 0.25 instead of 0.5, lr_intra 0.1
+instead of 0.25 and temperature 0.1 instead of 0.01 (with the frozen cells' N(0, 8^2) rewards, lr 0.5 and
+temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.1, lr_kappa 0.05 and
+option_temperature 1 for the policy over options, 2000 episodes (at 500, psi = 0 still takes ~65 steps an
+episode; at 2000, ~31), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales the
+penalty past the goal's value: measured here, the agent then rarely reaches the goal).
+
+Each trial has its own random stream (:mod:`safevar.tabular.sampling`); all trials run as parallel threads of one
+compiled kernel and the same config and seed give the same arrays bit for bit. :func:`train_reference` is the same
+algorithm in plain Python; the tests hold the kernel to it step for step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+from numpy.typing import NDArray
+
+from safevar.config import arg, check
+from safevar.envs.model import TabularModel, make_model
+from safevar.tabular.sampling import (
+    sample_probs,
+    sample_start,
+    sample_step,
+    softmax_row,
+    trial_seeds,
+    uniform,
+)
+
+DEFAULT_ENV = "safevar/FourRooms-v0"
+POLICIES_OVER_OPTIONS = ("softmax-kappa", "softmax-q", "egreedy-q")
+VARIANCE_TDS = ("critic", "sampled")
+TEST_STREAM = 11  # the random-stream family of test rollouts, apart from training's (stream 0)
+
+
+@dataclass(frozen=True)
+class Config:
+    psi: float | tuple[float, ...] = arg(
+        0.0,
+        "variance penalty psi >= 0: one number, or one value per option (0 is the risk-neutral Option-Critic)",
+    )
+    options: int = arg(4, "number of options")
+    gamma: float = arg(0.99, "discount factor in [0, 1]")
+    lam: float = arg(
+        1.0, "lambda in gamma_bar = (gamma * lambda)^2, the variance critic's discount (1: Var[G])"
+    )
+    lr_critic: float = arg(
+        0.25, "step size of Q_Omega and Q_U (Option-Critic: 0.5; noisy frozen rewards want less)"
+    )
+    lr_sigma: float = arg(0.1, "step size of the variance critic sigma")
+    lr_intra: float = arg(0.1, "step size of the intra-option policies (Option-Critic: 0.25); 0 freezes them")
+    lr_term: float = arg(0.25, "step size of the terminations (Option-Critic: 0.25); 0 freezes them")
+    lr_kappa: float = arg(
+        0.05, "step size of the policy over options kappa (softmax-kappa only); 0 freezes it"
+    )
+    temperature: float = arg(
+        0.1, "softmax temperature of the intra-option policies (> 0; Option-Critic: 0.01)"
+    )
+    policy_over_options: str = arg(
+        "softmax-kappa",
+        "softmax-kappa (own parameters, eq. 7), or the original Option-Critic's softmax-q / egreedy-q on Q_Omega",
+    )
+    option_temperature: float = arg(1.0, "temperature of softmax-kappa and softmax-q (> 0)")
+    epsilon: float = arg(0.01, "exploration of egreedy-q, in [0, 1]")
+    variance_td: str = arg(
+        "critic",
+        "TD error in the variance target: critic (r + gamma U - Q_U) or sampled (r + gamma Q_U(s', w', a') - Q_U)",
+    )
+    baseline: bool = arg(
+        True, "subtract Q_Omega(s, w) - psi_w sigma_Omega(s, w) in the intra-option gradient"
+    )
+    deliberation_cost: float = arg(0.0, "deliberation cost xi >= 0 added to the termination advantage")
+    nu_init: float = arg(0.0, "initial termination logit (0: beta = 0.5 everywhere)")
+    trials: int = arg(100, "independent trials, run together in one compiled batch")
+    episodes: int = arg(2000, "episodes per trial")
+    max_steps: int = arg(500, "time limit: an episode is truncated (not terminated) after this many steps")
+    seed: int = arg(0, "seed of every random draw; each trial gets its own stream from it")
+
+    def __post_init__(self) -> None:
+        check(self.options >= 1, f"options must be >= 1, got {self.options}")
+        psi = self.psi if isinstance(self.psi, tuple) else (self.psi,)
+        check(len(psi) > 0, "psi needs at least one value")
+        check(
+            len(psi) in (1, self.options),
+            f"psi must be one number or one value per option ({self.options}), got {len(psi)} values",
+        )
+        check(all(p >= 0 for p in psi), f"psi must be >= 0, got {self.psi}")
+        check(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
+        check(0.0 <= self.lam <= 1.0, f"lam (lambda) must be in [0, 1], got {self.lam}")
+        for name in ("lr_critic", "lr_sigma", "lr_intra", "lr_term", "lr_kappa"):
+            check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
+        check(self.temperature > 0, f"temperature must be > 0, got {self.temperature}")
+        check(
+            self.policy_over_options in POLICIES_OVER_OPTIONS,
+            f"policy_over_options must be one of {', '.join(POLICIES_OVER_OPTIONS)}, got {self.policy_over_options!r}",
+        )
+        check(
+            self.variance_td in VARIANCE_TDS,
+            f"variance_td must be one of {', '.join(VARIANCE_TDS)}, got {self.variance_td!r}",
+        )
+        check(self.option_temperature > 0, f"option_temperature must be > 0, got {self.option_temperature}")
+        check(0.0 <= self.epsilon <= 1.0, f"epsilon must be in [0, 1], got {self.epsilon}")
+        check(self.deliberation_cost >= 0, f"deliberation_cost must be >= 0, got {self.deliberation_cost}")
+        check(np.isfinite(self.nu_init), f"nu_init must be finite, got {self.nu_init}")
+        check(self.trials >= 1, f"trials must be >= 1, got {self.trials}")
+        check(self.episodes >= 1, f"episodes must be >= 1, got {self.episodes}")
+        check(self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
+        check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
+
+    @property
+    def gamma_bar(self) -> float:
+        return (self.gamma * self.lam) ** 2
+
+    @property
+    def psi_per_option(self) -> NDArray[np.float64]:
+        """``psi_w`` for every option ``[W]``."""
+        psi = np.asarray(self.psi if isinstance(self.psi, tuple) else (self.psi,), dtype=float)
+        return np.broadcast_to(psi, (self.options,)).copy()
+
+    @property
+    def mode(self) -> int:
+        return POLICIES_OVER_OPTIONS.index(self.policy_over_options)
+
+
+@dataclass(frozen=True, eq=False)
+class Result:
+    """What :func:`train` returns; every array has a leading trials axis."""
+
+    theta: NDArray[np.float64]  # [trials, S, W, A] intra-option preferences
+    nu: NDArray[np.float64]  # [trials, S, W] termination logits
+    kappa: NDArray[
+        np.float64
+    ]  # [trials, S, W] policy-over-options preferences (softmax-kappa; zero otherwise)
+    q_u: NDArray[np.float64]  # [trials, S, W, A]
+    q_omega: NDArray[np.float64]  # [trials, S, W]
+    sigma: NDArray[np.float64]  # [trials, S, W, A] variance of the return given (s, w, a)
+    intra_policy: NDArray[np.float64]  # [trials, S, W, A] pi(a|s, w)
+    termination: NDArray[np.float64]  # [trials, S, W] beta(s, w)
+    option_policy: NDArray[np.float64]  # [trials, S, W] mu(w|s)
+    returns: NDArray[np.float64]  # [trials, episodes], undiscounted
+    discounted_returns: NDArray[np.float64]  # [trials, episodes], sum of gamma^t r
+    abs_td_errors: NDArray[np.float64]  # [trials, episodes]: sum over the episode of |r + gamma U - Q_U|
+    option_switches: NDArray[np.int64]  # [trials, episodes]: steps where the active option changed
+    episode_lengths: NDArray[np.int64]  # [trials, episodes]
+    frozen_steps: NDArray[np.int64]  # [trials, episodes]: steps that started in a frozen cell
+    steps: NDArray[np.int64]  # [trials]: transitions per trial
+    config: Config
+    seed: int
+    seconds: float
+    model: TabularModel
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Policies from parameters (compiled, so that the kernel and the reference compute them bit for bit alike)
+
+
+@njit(cache=True)
+def sigmoid(x):
+    if x >= 0.0:
+        return 1.0 / (1.0 + np.exp(-x))
+    e = np.exp(x)
+    return e / (1.0 + e)
+
+
+@njit(cache=True)
+def option_row(mode, kappa_s, q_omega_s, option_temperature, epsilon, out):
+    """``mu(.|s)`` into ``out``: softmax of kappa (mode 0) or of Q_Omega (mode 1), or epsilon-greedy on Q_Omega."""
+    W = out.shape[0]
+    if mode == 0:
+        softmax_row(kappa_s, option_temperature, out)
+    elif mode == 1:
+        softmax_row(q_omega_s, option_temperature, out)
+    else:
+        best = 0
+        for w in range(1, W):
+            if q_omega_s[w] > q_omega_s[best]:
+                best = w
+        for w in range(W):
+            out[w] = epsilon / W
+        out[best] += 1.0 - epsilon
+
+
+@njit(cache=True)
+def state_value(mode, mu_s, q_omega_s):
+    """``V(s)``: the expectation under mu for softmax-kappa, the maximum for the original Option-Critic's modes."""
+    if mode == 0:
+        v = 0.0
+        for w in range(q_omega_s.shape[0]):
+            v += mu_s[w] * q_omega_s[w]
+        return v
+    v = q_omega_s[0]
+    for w in range(1, q_omega_s.shape[0]):
+        if q_omega_s[w] > v:
+            v = q_omega_s[w]
+    return v
+
+
+@njit(cache=True)
+def weighted_sum(p, x):
+    total = 0.0
+    for i in range(p.shape[0]):
+        total += p[i] * x[i]
+    return total
+
+
+def policies(config: Config, theta: NDArray, nu: NDArray, kappa: NDArray, q_omega: NDArray):
+    """``pi [.., S, W, A]``, ``beta [.., S, W]``, ``mu [.., S, W]`` of the given tables (any leading axes)."""
+    z = (theta - theta.max(axis=-1, keepdims=True)) / config.temperature
+    pi = np.exp(z)
+    pi /= pi.sum(axis=-1, keepdims=True)
+    beta = 1.0 / (1.0 + np.exp(-nu))
+    if config.policy_over_options == "egreedy-q":
+        best = np.argmax(q_omega, axis=-1)
+        mu = np.full(q_omega.shape, config.epsilon / config.options)
+        np.put_along_axis(mu, best[..., None], mu.take(0, axis=-1)[..., None] + 1.0 - config.epsilon, axis=-1)
+    else:
+        prefs = kappa if config.policy_over_options == "softmax-kappa" else q_omega
+        z = (prefs - prefs.max(axis=-1, keepdims=True)) / config.option_temperature
+        mu = np.exp(z)
+        mu /= mu.sum(axis=-1, keepdims=True)
+    return pi, beta, mu
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Training
+
+
+def _check_model(model: TabularModel) -> None:
+    if model.n_actions < 2:
+        raise ValueError("the environment needs at least two actions")
+
+
+def _tables(config: Config, model: TabularModel):
+    T, S, W, A = config.trials, model.n_states, config.options, model.n_actions
+    return {
+        "theta": np.zeros((T, S, W, A)),
+        "nu": np.full((T, S, W), float(config.nu_init)),
+        "kappa": np.zeros((T, S, W)),
+        "q_u": np.zeros((T, S, W, A)),
+        "q_omega": np.zeros((T, S, W)),
+        "sigma": np.zeros((T, S, W, A)),
+    }
+
+
+def _outputs(config: Config):
+    shape = (config.trials, config.episodes)
+    return {
+        "returns": np.zeros(shape),
+        "discounted_returns": np.zeros(shape),
+        "abs_td_errors": np.zeros(shape),
+        "option_switches": np.zeros(shape, np.int64),
+        "episode_lengths": np.zeros(shape, np.int64),
+        "frozen_steps": np.zeros(shape, np.int64),
+    }
+
+
+def _result(config, model, tables, outs, steps, seconds) -> Result:
+    pi, beta, mu = policies(config, tables["theta"], tables["nu"], tables["kappa"], tables["q_omega"])
+    return Result(
+        **tables, **outs, intra_policy=pi, termination=beta, option_policy=mu, steps=steps, config=config,
+        seed=config.seed, seconds=seconds, model=model,
+    )  # fmt: skip
+
+
+def _scalars(config: Config) -> tuple:
+    return (
+        config.mode, float(config.gamma), float(config.gamma_bar), float(config.lr_critic), float(config.lr_sigma),
+        float(config.lr_intra), float(config.lr_term), float(config.lr_kappa), float(config.temperature),
+        float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled", bool(config.baseline),
+        float(config.deliberation_cost),
+    )  # fmt: skip
+
+
+def train(
+    config: Config,
+    env: str | TabularModel = DEFAULT_ENV,
+    *,
+    progress: bool = False,
+    chunk_episodes: int = 50,
+    **env_kwargs,
+) -> Result:
+    """Run ``config.trials`` trials of Safe Option-Critic together; ``env`` is a Gymnasium id or a model.
+
+    The episodes run in chunks (for the progress bar); chunking does not change any number.
+    """
+    from tqdm.auto import tqdm
+
+    model = make_model(env, **env_kwargs)
+    _check_model(model)
+    sp = model.sparse()
+    tables = _tables(config, model)
+    outs = _outputs(config)
+    steps = np.zeros(config.trials, np.int64)
+    rng = trial_seeds(config.seed, config.trials)
+    psi = config.psi_per_option
+    started = time.perf_counter()
+    bar = tqdm(
+        total=config.episodes, desc=f"safe-oc psi={_psi_text(config.psi)}", unit="ep", disable=not progress
+    )
+    for first in range(0, config.episodes, chunk_episodes):
+        count = min(chunk_episodes, config.episodes - first)
+        _train_kernel(
+            sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum, sp.frozen,
+            *tables.values(), rng, first, count, config.max_steps, psi, *_scalars(config), *outs.values(), steps,
+        )  # fmt: skip
+        bar.update(count)
+    bar.close()
+    return _result(config, model, tables, outs, steps, time.perf_counter() - started)
+
+
+def _psi_text(psi: float | tuple[float, ...]) -> str:
+    return ",".join(f"{p:g}" for p in psi) if isinstance(psi, tuple) else f"{psi:g}"
+
+
+@njit(cache=True)
+def _run_trial(
+    t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
+    theta, nu, kappa, q_u, q_omega, sigma, rng, first, count, max_steps, psi,
+    mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
+    sampled_td, baseline, xi,
+    returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
+):  # fmt: skip
+    S, W, A = q_u.shape
+    # Caches of pi, beta and mu, recomputed row by row whenever their parameters change.
+    pi = np.empty((S, W, A))
+    beta = np.empty((S, W))
+    mu = np.empty((S, W))
+    for s in range(S):
+        for w in range(W):
+            softmax_row(theta[s, w], temperature, pi[s, w])
+            beta[s, w] = sigmoid(nu[s, w])
+        option_row(mode, kappa[s], q_omega[s], option_temperature, epsilon, mu[s])
+    sigma_omega2 = np.empty(W)
+    for ep in range(first, first + count):
+        s = sample_start(rng, t, start_cum)
+        w = sample_probs(rng, t, mu[s])
+        a = sample_probs(rng, t, pi[s, w])
+        ret, disc_ret, discount, td_sum, n_switch, n_frozen, k = 0.0, 0.0, 1.0, 0.0, 0, 0, 0
+        while k < max_steps:
+            s2, r = sample_step(rng, t, s, a, next_state, cum_prob, r_mean, r_std)
+            k += 1
+            if frozen[s]:
+                n_frozen += 1
+            ret += r
+            disc_ret += discount * r
+            discount *= gamma
+            done = terminal[s2]
+            w2, a2 = w, 0
+            b2, v2, sigma_v2, u, u_sigma, q_next = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+            if not done:
+                b2 = beta[s2, w]
+                if uniform(rng, t) < b2:
+                    w2 = sample_probs(rng, t, mu[s2])
+                if w2 != w:
+                    n_switch += 1
+                a2 = sample_probs(rng, t, pi[s2, w2])
+                v2 = state_value(mode, mu[s2], q_omega[s2])
+                for o in range(W):
+                    sigma_omega2[o] = weighted_sum(pi[s2, o], sigma[s2, o])
+                sigma_v2 = weighted_sum(mu[s2], sigma_omega2)
+                u = (1.0 - b2) * q_omega[s2, w] + b2 * v2
+                u_sigma = (1.0 - b2) * sigma_omega2[w] + b2 * sigma_v2
+                q_next = q_u[s2, w2, a2]
+            # Critics.
+            target = r + gamma * u
+            delta_omega = target - q_omega[s, w]
+            delta_u = target - q_u[s, w, a]
+            delta = r + gamma * q_next - q_u[s, w, a] if sampled_td else delta_u
+            delta_sigma = delta * delta + gamma_bar * u_sigma - sigma[s, w, a]
+            td_sum += abs(delta_u)
+            q_omega[s, w] += lr_c * delta_omega
+            q_u[s, w, a] += lr_c * delta_u
+            sigma[s, w, a] += lr_s * delta_sigma
+            if mode != 0:
+                option_row(mode, kappa[s], q_omega[s], option_temperature, epsilon, mu[s])
+            # Intra-option policy (eq. 5).
+            psi_w = psi[w]
+            if lr_intra > 0.0:
+                critic = q_u[s, w, a] - psi_w * sigma[s, w, a]
+                if baseline:
+                    critic -= q_omega[s, w] - psi_w * weighted_sum(pi[s, w], sigma[s, w])
+                step = lr_intra * critic
+                for b in range(A):
+                    indicator = 1.0 if b == a else 0.0
+                    theta[s, w, b] += step * (indicator - pi[s, w, b])
+                softmax_row(theta[s, w], temperature, pi[s, w])
+            if not done:
+                # Termination (eq. 6) of the option that entered s'.
+                if lr_term > 0.0:
+                    advantage = (q_omega[s2, w] - v2) - psi_w * (sigma_omega2[w] - sigma_v2) + xi
+                    nu[s2, w] -= lr_term * b2 * (1.0 - b2) * advantage
+                    beta[s2, w] = sigmoid(nu[s2, w])
+                # Policy over options (eq. 7).
+                if mode == 0 and lr_kappa > 0.0:
+                    mean = 0.0
+                    for o in range(W):
+                        mean += mu[s2, o] * (q_omega[s2, o] - psi[o] * sigma_omega2[o])
+                    for o in range(W):
+                        x = q_omega[s2, o] - psi[o] * sigma_omega2[o]
+                        kappa[s2, o] += lr_kappa * b2 * mu[s2, o] * (x - mean)
+                    option_row(mode, kappa[s2], q_omega[s2], option_temperature, epsilon, mu[s2])
+            s, w, a = s2, w2, a2
+            if done:
+                break
+        returns[t, ep] = ret
+        discounted[t, ep] = disc_ret
+        abs_td[t, ep] = td_sum
+        switches[t, ep] = n_switch
+        lengths[t, ep] = k
+        frozen_steps[t, ep] = n_frozen
+        steps[t] += k
+
+
+@njit(parallel=True, cache=True)
+def _train_kernel(
+    next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
+    theta, nu, kappa, q_u, q_omega, sigma, rng, first, count, max_steps, psi,
+    mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
+    sampled_td, baseline, xi,
+    returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
+):  # fmt: skip
+    for t in prange(theta.shape[0]):
+        _run_trial(
+            t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
+            theta[t], nu[t], kappa[t], q_u[t], q_omega[t], sigma[t], rng, first, count, max_steps, psi,
+            mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature,
+            epsilon, sampled_td, baseline, xi,
+            returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
+        )  # fmt: skip
+
+
+def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env_kwargs) -> Result:
+    """The same algorithm as :func:`train`, written plainly: one trial, one step at a time, no caches.
+
+    It draws from the same random streams in the same order, so on the same seed it takes the same actions and
+    computes the same tables bit for bit; the tests compare the two. It is slow (pure Python): use it to read or to
+    check the algorithm, not to run experiments.
+    """
+    model = make_model(env, **env_kwargs)
+    _check_model(model)
+    sp = model.sparse()
+    W, A = config.options, model.n_actions
+    tables = _tables(config, model)
+    outs = _outputs(config)
+    steps = np.zeros(config.trials, np.int64)
+    rng = trial_seeds(config.seed, config.trials)
+    psi, gamma, mode = config.psi_per_option, config.gamma, config.mode
+    started = time.perf_counter()
+    for t in range(config.trials):
+        theta, nu, kappa = tables["theta"][t], tables["nu"][t], tables["kappa"][t]
+        q_u, q_omega, sigma = tables["q_u"][t], tables["q_omega"][t], tables["sigma"][t]
+
+        def pi(state: int, option: int, theta=theta) -> np.ndarray:
+            out = np.empty(A)
+            softmax_row(theta[state, option], config.temperature, out)
+            return out
+
+        def mu(state: int, kappa=kappa, q_omega=q_omega) -> np.ndarray:
+            out = np.empty(W)
+            option_row(mode, kappa[state], q_omega[state], config.option_temperature, config.epsilon, out)
+            return out
+
+        def sigma_omega(state: int, option: int, sigma=sigma) -> float:  # sum_a pi(a|s, w) sigma(s, w, a)
+            return float(weighted_sum(pi(state, option), sigma[state, option]))
+
+        for ep in range(config.episodes):
+            s = sample_start(rng, t, sp.start_cum)
+            w = sample_probs(rng, t, mu(s))
+            a = sample_probs(rng, t, pi(s, w))
+            discount = 1.0
+            for k in range(1, config.max_steps + 1):
+                s2, r = sample_step(rng, t, s, a, sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std)
+                outs["frozen_steps"][t, ep] += int(model.frozen[s])
+                outs["returns"][t, ep] += r
+                outs["discounted_returns"][t, ep] += discount * r
+                discount *= gamma
+                done = bool(model.terminal[s2])
+                w2, a2 = w, 0
+                b2 = v2 = sigma_v2 = u = u_sigma = q_next = 0.0
+                sigma_omega2 = np.zeros(W)
+                if not done:
+                    # The option that entered s' ends with probability beta(s', w); a new one is drawn from mu.
+                    b2 = float(sigmoid(nu[s2, w]))
+                    mu2 = mu(s2)
+                    if uniform(rng, t) < b2:
+                        w2 = sample_probs(rng, t, mu2)
+                    outs["option_switches"][t, ep] += int(w2 != w)
+                    a2 = sample_probs(rng, t, pi(s2, w2))
+                    v2 = float(state_value(mode, mu2, q_omega[s2]))
+                    sigma_omega2 = np.array([sigma_omega(s2, o) for o in range(W)])
+                    sigma_v2 = float(weighted_sum(mu2, sigma_omega2))
+                    u = (1.0 - b2) * q_omega[s2, w] + b2 * v2
+                    u_sigma = (1.0 - b2) * sigma_omega2[w] + b2 * sigma_v2
+                    q_next = q_u[s2, w2, a2]
+                # Critics: intra-option Q-learning toward r + gamma U(s', w); the variance critic (eq. 4).
+                target = r + gamma * u
+                delta_omega = target - q_omega[s, w]
+                delta_u = target - q_u[s, w, a]
+                delta = r + gamma * q_next - q_u[s, w, a] if config.variance_td == "sampled" else delta_u
+                delta_sigma = delta * delta + config.gamma_bar * u_sigma - sigma[s, w, a]
+                outs["abs_td_errors"][t, ep] += abs(delta_u)
+                q_omega[s, w] += config.lr_critic * delta_omega
+                q_u[s, w, a] += config.lr_critic * delta_u
+                sigma[s, w, a] += config.lr_sigma * delta_sigma
+                # Intra-option policy (eq. 5): logits step along (Q_U - psi sigma) [- baseline] * grad log pi.
+                if config.lr_intra > 0:
+                    critic = q_u[s, w, a] - psi[w] * sigma[s, w, a]
+                    if config.baseline:
+                        critic -= q_omega[s, w] - psi[w] * sigma_omega(s, w)
+                    theta[s, w] += config.lr_intra * critic * (np.eye(A)[a] - pi(s, w))
+                if not done:
+                    # Termination (eq. 6): -grad beta * (A_Q - psi A_sigma + xi).
+                    if config.lr_term > 0:
+                        advantage = (q_omega[s2, w] - v2) - psi[w] * (sigma_omega2[w] - sigma_v2)
+                        advantage += config.deliberation_cost
+                        nu[s2, w] -= config.lr_term * b2 * (1.0 - b2) * advantage
+                    # Policy over options (eq. 7): beta * sum_w' grad mu(w'|s') (Q_Omega - psi sigma_Omega).
+                    if mode == 0 and config.lr_kappa > 0:
+                        mu2 = mu(s2)
+                        x = q_omega[s2] - psi * sigma_omega2
+                        mean = float(weighted_sum(mu2, x))
+                        kappa[s2] += config.lr_kappa * b2 * mu2 * (x - mean)
+                s, w, a = s2, w2, a2
+                outs["episode_lengths"][t, ep] = k
+                if done:
+                    break
+            steps[t] += outs["episode_lengths"][t, ep]
+    return _result(config, model, tables, outs, steps, time.perf_counter() - started)
+
+
+def with_psi(config: Config, psi: float | tuple[float, ...]) -> Config:
+    return dataclasses.replace(config, psi=psi)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Exact evaluation through the flat policy over (s, w)
+
+
+def option_model(model: TabularModel, termination: NDArray, option_policy: NDArray) -> TabularModel:
+    """The MDP over the augmented state ``z = s * W + w`` that fixed options induce.
+
+    ``P((s', w') | (s, w), a) = P(s'|s, a) [(1 - beta(s', w)) 1[w' = w] + beta(s', w) mu(w'|s')]``, the same
+    rewards, ``start(s, w) = start(s) mu(w|s)``. With the flat policy ``pi(a|s, w)`` (:func:`flat_policy`) its exact
+    values are ``Q_U`` (action values), ``Q_Omega`` (state values) and the return variances ``sigma``, so
+    :mod:`safevar.exact` evaluates the options exactly. This chain is Markov in ``z`` for any tabular options.
+    """
+    S, W = termination.shape
+    switch = np.einsum("tw,tv->twv", termination, option_policy)  # [S', W, W']
+    switch += (1.0 - termination)[:, :, None] * np.eye(W)[None]
+    P = np.einsum("sat,twv->swatv", model.P, switch).reshape(S * W, model.n_actions, S * W)
+    widen = lambda x: np.broadcast_to(x[:, None, :, :, None], (S, W, *x.shape[1:], W)).reshape(P.shape)  # noqa: E731
+    start = (model.start[:, None] * option_policy).reshape(-1)
+    return TabularModel(
+        P=P,
+        reward_mean=np.ascontiguousarray(widen(model.reward_mean)),
+        reward_var=np.ascontiguousarray(widen(model.reward_var)),
+        terminal=np.repeat(model.terminal, W),
+        start=start / start.sum(),
+        frozen=np.repeat(model.frozen, W),
+        name=f"{model.name} x {W} options",
+    )
+
+
+def flat_policy(intra_policy: NDArray) -> NDArray[np.float64]:
+    """``pi(a|s, w)`` ``[S, W, A]`` as a policy ``[S * W, A]`` on :func:`option_model`'s states."""
+    S, W, A = intra_policy.shape
+    return np.ascontiguousarray(intra_policy.reshape(S * W, A))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Test phase
+
+
+@dataclass(frozen=True, eq=False)
+class Rollouts:
+    """Test-phase trajectories of each trial's final options (the policies as learned, sampled, no learning)."""
+
+    option_visits: NDArray[
+        np.int64
+    ]  # [trials, S, W]: steps that started in each state with each option active
+    returns: NDArray[np.float64]  # [trials, episodes]
+    discounted_returns: NDArray[np.float64]  # [trials, episodes]
+    lengths: NDArray[np.int64]  # [trials, episodes]
+    option_switches: NDArray[np.int64]  # [trials, episodes]
+    trajectory_states: NDArray[
+        np.int64
+    ]  # [trials, max_steps + 1]: one trajectory per trial, -1 after its end
+    trajectory_options: NDArray[
+        np.int64
+    ]  # [trials, max_steps + 1]: the option active in each of those states
+    frozen: NDArray[np.bool_]  # [S]
+
+    @property
+    def visits(self) -> NDArray[np.int64]:
+        """``[trials, S]``: steps that started in each state."""
+        return self.option_visits.sum(axis=2)
+
+    @property
+    def frozen_visit_fraction(self) -> NDArray[np.float64]:
+        """Per trial: the fraction of steps that started in a frozen cell."""
+        return self.visits[:, self.frozen].sum(axis=1) / np.maximum(self.visits.sum(axis=1), 1)
+
+    @property
+    def option_frozen_fraction(self) -> NDArray[np.float64]:
+        """``[trials, W]``: of the steps each option ran, the fraction that started in a frozen cell."""
+        return self.option_visits[:, self.frozen].sum(axis=1) / np.maximum(self.option_visits.sum(axis=1), 1)
+
+
+def sample_rollouts(result: Result, episodes: int = 100, *, trajectory_start: int | None = 0) -> Rollouts:
+    """``episodes`` test trajectories per trial from the start distribution, plus one recorded trajectory per trial.
+
+    The recorded trajectory (for Fig. 5) begins in ``trajectory_start`` (default state 0, the top-left corner of
+    Four Rooms, from where the shortest way to the goal crosses the frozen hallway), or in a start-distribution
+    state when it is None. The draws come from the test stream of ``config.seed``, apart from training's.
+    """
+    config, model = result.config, result.model
+    if episodes < 1:
+        raise ValueError(f"test episodes must be >= 1, got {episodes}")
+    if trajectory_start is not None and not (
+        0 <= trajectory_start < model.n_states and not model.terminal[trajectory_start]
+    ):
+        raise ValueError(
+            f"trajectory_start must be a non-terminal state in [0, {model.n_states}), got {trajectory_start}"
+        )
+    sp = model.sparse()
+    T, L = config.trials, config.max_steps + 1
+    visits = np.zeros((T, model.n_states, config.options), np.int64)
+    returns, discounted = np.zeros((T, episodes)), np.zeros((T, episodes))
+    lengths, switches = np.zeros((T, episodes), np.int64), np.zeros((T, episodes), np.int64)
+    states, options = np.full((T, L), -1, np.int64), np.full((T, L), -1, np.int64)
+    rng = trial_seeds(config.seed, T, stream=TEST_STREAM)
+    _rollout_kernel(
+        sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum,
+        result.intra_policy, result.termination, result.option_policy, rng, episodes, config.max_steps,
+        float(config.gamma), -1 if trajectory_start is None else int(trajectory_start),
+        visits, returns, discounted, lengths, switches, states, options,
+    )  # fmt: skip
+    return Rollouts(visits, returns, discounted, lengths, switches, states, options, model.frozen.copy())
+
+
+@njit(parallel=True, cache=True)
+def _rollout_kernel(
+    next_state, cum_prob, r_mean, r_std, terminal, start_cum, pi, beta, mu, rng, episodes, max_steps, gamma,
+    trajectory_start, visits, returns, discounted, lengths, switches, states, options,
+):  # fmt: skip
+    for t in prange(pi.shape[0]):
+        for ep in range(
+            episodes + 1
+        ):  # the last one is the recorded trajectory, not counted in the statistics
+            record = ep == episodes
+            s = sample_start(rng, t, start_cum)
+            if record and trajectory_start >= 0:
+                s = trajectory_start
+            w = sample_probs(rng, t, mu[t, s])
+            ret, disc, discount, k, n_switch = 0.0, 0.0, 1.0, 0, 0
+            if record:
+                states[t, 0], options[t, 0] = s, w
+            while k < max_steps:
+                a = sample_probs(rng, t, pi[t, s, w])
+                s2, r = sample_step(rng, t, s, a, next_state, cum_prob, r_mean, r_std)
+                if not record:
+                    visits[t, s, w] += 1
+                ret += r
+                disc += discount * r
+                discount *= gamma
+                k += 1
+                s = s2
+                if terminal[s]:
+                    if record:
+                        states[t, k], options[t, k] = s, w
+                    break
+                if uniform(rng, t) < beta[t, s, w]:
+                    w2 = sample_probs(rng, t, mu[t, s])
+                    n_switch += int(w2 != w)
+                    w = w2
+                if record:
+                    states[t, k], options[t, k] = s, w
+            if not record:
+                returns[t, ep] = ret
+                discounted[t, ep] = disc
+                lengths[t, ep] = k
+                switches[t, ep] = n_switch

@@ -1,0 +1,208 @@
+"""Tabular Safe Option-Critic: kernel vs reference, critics vs exact values, learning, per-option psi, CLI errors."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from safevar import cli, exact
+from safevar.envs import build_model
+from safevar.tabular import safe_oc
+
+TABLES = ("theta", "nu", "kappa", "q_u", "q_omega", "sigma")
+CURVES = (
+    "returns",
+    "discounted_returns",
+    "abs_td_errors",
+    "option_switches",
+    "episode_lengths",
+    "frozen_steps",
+)
+
+SMALL = "\n".join(["wwwwww", "w f Gw", "w  f w", "wwwwww"])
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        {"psi": (0.0, 0.05, 0.0, 0.1), "variance_td": "sampled", "deliberation_cost": 0.02},
+        {"policy_over_options": "egreedy-q", "psi": 0.05, "baseline": False},
+        {"policy_over_options": "softmax-q", "option_temperature": 0.1, "psi": 0.02},
+    ],
+)
+def test_kernel_matches_reference_bit_for_bit(extra):
+    config = safe_oc.Config(trials=2, episodes=4, seed=3, max_steps=200, **extra)
+    fast = safe_oc.train(config, chunk_episodes=3)
+    ref = safe_oc.train_reference(config)
+    for name in TABLES + CURVES + ("steps",):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+    assert fast.steps.sum() > 0
+
+
+def test_same_seed_same_arrays_and_rollouts():
+    config = safe_oc.Config(trials=3, episodes=20, seed=5, psi=0.01)
+    a, b = safe_oc.train(config), safe_oc.train(config, chunk_episodes=7)
+    for name in TABLES + CURVES:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    ra, rb = safe_oc.sample_rollouts(a, 10), safe_oc.sample_rollouts(b, 10)
+    np.testing.assert_array_equal(ra.option_visits, rb.option_visits)
+    np.testing.assert_array_equal(ra.trajectory_states, rb.trajectory_states)
+    assert ra.trajectory_states[0, 0] == 0  # the recorded trajectory starts in state 0 by default
+
+
+def _exact_critics(model, pi, beta, mu, gamma, gamma_bar):
+    """Q_U, Q_Omega and the fixed point of the variance critic with the critic's TD error, by linear solves."""
+    S, W, A = pi.shape
+    aug = safe_oc.option_model(model, beta, mu)
+    ev = exact.evaluate(aug, safe_oc.flat_policy(pi), gamma)
+    q_u, q_omega = ev.q.reshape(S, W, A), ev.v.reshape(S, W)
+    live = ~model.terminal
+    v = (mu * q_omega).sum(axis=1)
+    u = ((1 - beta) * q_omega + beta * v[:, None]) * live[:, None]  # U(s', w)
+    target = model.reward_mean[:, None, :, :] + gamma * u.T[None, :, None, :]  # [s, w, a, s']
+    local = np.einsum("sat,swat->swa", model.P, model.reward_var[:, None] + (target - q_u[..., None]) ** 2)
+    local[~live] = 0.0
+    P = aug.P * np.repeat(live, W)[None, None, :]
+    P_pi = np.einsum("za,zay->zy", safe_oc.flat_policy(pi), P)
+    sigma_omega = np.linalg.solve(np.eye(S * W) - gamma_bar * P_pi, (pi * local).sum(axis=2).reshape(-1))
+    sigma = local.reshape(S * W, A) + gamma_bar * np.einsum("zay,y->za", P, sigma_omega)
+    return q_u, q_omega, sigma.reshape(S, W, A), ev.var_q.reshape(S, W, A)
+
+
+@pytest.mark.parametrize("variance_td", ["critic", "sampled"])
+def test_critics_approach_exact_values_of_fixed_options(variance_td):
+    # Actor rates 0, psi 0: fixed uniform options terminating with probability 1/2; the chain over (s, w) is Markov.
+    model = build_model(SMALL, 0.2, "action", 2.0, 10.0)
+    config = safe_oc.Config(
+        options=2, gamma=0.9, lr_critic=0.02, lr_sigma=0.02, lr_intra=0.0, lr_term=0.0, lr_kappa=0.0, trials=16,
+        episodes=3000, seed=1, variance_td=variance_td,
+    )  # fmt: skip
+    result = safe_oc.train(config, model)
+    np.testing.assert_array_equal(result.intra_policy[0], 0.25)
+    q_u, q_omega, sigma_critic, var_q = _exact_critics(
+        model,
+        result.intra_policy[0],
+        result.termination[0],
+        result.option_policy[0],
+        config.gamma,
+        config.gamma_bar,
+    )
+    live = ~model.terminal
+    np.testing.assert_allclose(result.q_omega.mean(0)[live], q_omega[live], atol=0.15)
+    np.testing.assert_allclose(result.q_u.mean(0)[live], q_u[live], atol=0.2)
+    truth = sigma_critic if variance_td == "critic" else var_q  # sampled TD error: the variance of the return
+    scale = truth[live].max()
+    assert np.abs(result.sigma.mean(0)[live] - truth[live]).max() < 0.08 * scale
+    if variance_td == "sampled":
+        assert (
+            var_q[live] >= sigma_critic[live] - 1e-9
+        ).all()  # the choice of options and actions adds variance
+
+
+def _optimal_start_return(model, gamma):
+    v = np.zeros(model.n_states)
+    r = model.expected_reward()
+    for _ in range(2000):
+        v = np.where(model.terminal, 0.0, (r + gamma * np.einsum("sat,t->sa", model.P, v)).max(axis=1))
+    return float(model.start @ v)
+
+
+def test_psi0_original_option_critic_is_near_optimal():
+    model = build_model(
+        "\n".join(["wwwwwww", "w     w", "w     w", "w    Gw", "wwwwwww"]), 0.2, "action", 8.0, 50.0
+    )
+    config = safe_oc.Config(policy_over_options="egreedy-q", trials=10, episodes=300, seed=2)
+    result = safe_oc.train(config, model)
+    best = _optimal_start_return(model, config.gamma)
+    exact_means = [
+        exact.start_return(safe_oc.option_model(model, b, m), safe_oc.flat_policy(p), config.gamma).mean
+        for p, b, m in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
+    ]
+    assert np.mean(exact_means) > 0.93 * best
+    assert result.discounted_returns[:, -100:].mean() > 0.9 * best
+
+
+@pytest.fixture(scope="module")
+def four_rooms_runs():
+    base = safe_oc.Config(trials=30, episodes=500, seed=0)
+    runs = {}
+    for psi in (0.0, 0.01, (0.0, 0.0, 0.05, 0.05)):
+        result = safe_oc.train(dataclasses.replace(base, psi=psi))
+        runs[psi] = (result, safe_oc.sample_rollouts(result))
+    return runs
+
+
+@pytest.mark.slow
+def test_psi_positive_visits_frozen_less_at_comparable_return(four_rooms_runs):
+    neutral, neutral_test = four_rooms_runs[0.0]
+    safe, safe_test = four_rooms_runs[0.01]
+    assert safe_test.frozen_visit_fraction.mean() < 0.3 * neutral_test.frozen_visit_fraction.mean()
+    assert (
+        safe.returns[:, -100:].mean() > 0.9 * neutral.returns[:, -100:].mean()
+    )  # the goal is reached as often
+    assert (
+        safe.discounted_returns[:, -100:].mean() > 0.7 * neutral.discounted_returns[:, -100:].mean()
+    )  # detour
+    assert (
+        safe.discounted_returns[:, -100:].std(0).mean() < neutral.discounted_returns[:, -100:].std(0).mean()
+    )
+
+
+@pytest.mark.slow
+def test_per_option_psi_changes_only_the_penalised_options(four_rooms_runs):
+    _, neutral_test = four_rooms_runs[0.0]
+    _, mixed_test = four_rooms_runs[(0.0, 0.0, 0.05, 0.05)]
+    per_option = mixed_test.option_frozen_fraction.mean(axis=0)
+    neutral = neutral_test.option_frozen_fraction.mean()
+    assert per_option[2:].max() < 0.3 * per_option[:2].min()  # penalised options keep out of the frozen cells
+    assert per_option[:2].min() > 0.5 * neutral  # the others still go there about as much as without psi
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--psi", "-1"],
+        ["--psi", "0,0.1"],
+        ["--psi", "abc"],
+        ["--options", "0"],
+        ["--lr-intra", "-0.5"],
+        ["--temperature", "0"],
+        ["--policy-over-options", "greedy"],
+        ["--variance-td", "mc"],
+        ["--epsilon", "2"],
+        ["--deliberation-cost", "-1"],
+        ["--trials", "0"],
+        ["--episodes", "0"],
+        ["--test-episodes", "0"],
+        ["--gamma", "1.5"],
+    ],
+)
+def test_every_config_error_is_one_line(flags, tmp_path, capsys):
+    rc = cli.main(["train", "safe-oc", *flags, "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith("safevar: error:"), err
+    assert not (tmp_path / "run").exists()
+
+
+def test_cli_writes_the_run_directory(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "run"
+    rc = cli.main(["train", "safe-oc", "--psi", "0", "0,0,0.02,0.02", "--trials", "2", "--episodes", "30",
+                   "--test-episodes", "5", "--out", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"config.json", "returns.npz", "summary.json", "fig2_visitation.png", "fig4_learning_curves.png",
+            "fig5_trajectories.png", "terminations_psi0.png"} <= names  # fmt: skip
+    runs = json.loads((out / "summary.json").read_text())["runs"]
+    assert runs[1]["psi"] == [0, 0, 0.02, 0.02]
+    for key in ("psi", "trials", "episodes", "mean_return_last100", "across_trial_std_last100",
+                "mean_discounted_return_last100", "across_trial_std_discounted_last100", "frozen_visit_fraction",
+                "exact_start_return_mean", "exact_start_return_std", "transitions", "seconds",
+                "option_switches_per_episode"):  # fmt: skip
+        assert key in runs[0]
+    assert np.isfinite(runs[0]["exact_start_return_mean"])
