@@ -13,6 +13,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from safevar import __version__, exact
+from safevar.analysis.metrics import across_trial_std, window_mean
 from safevar.envs import ENV_ID
 from safevar.envs.model import TabularModel, make_model
 
@@ -94,3 +98,44 @@ def psi_label(psi: float) -> str:
 
 def psi_slug(psi: float) -> str:
     return f"psi{psi:g}".replace(".", "p")
+
+
+def config_record(
+    algorithm: str, config: dict, psis: list, env: str, env_kwargs: dict, test_episodes: int
+) -> dict:
+    """The ``config.json`` of a tabular sweep: ``config`` is one run's config dict, ``psi`` becomes the list run."""
+    return {
+        "algorithm": algorithm,
+        "safevar_version": __version__,
+        "env": env,
+        "env_kwargs": env_kwargs,
+        "config": {**config, "psi": psis},
+        "test_episodes": test_episodes,
+    }
+
+
+def learning_summary(returns: np.ndarray, discounted_returns: np.ndarray) -> dict:
+    """The paper's statistics of ``[trials, episodes]`` curves over the last 100 episodes."""
+    return {
+        "mean_return_last100": window_mean(returns),
+        "across_trial_std_last100": across_trial_std(returns),
+        "mean_discounted_return_last100": window_mean(discounted_returns),
+        "across_trial_std_discounted_last100": across_trial_std(discounted_returns),
+    }
+
+
+def exact_summary(models_and_policies, gamma: float) -> dict:
+    """Exact mean and std of the start-state return of each trial's final policy, averaged over trials.
+
+    A trial whose figure is infinite (gamma = 1 and a policy that may never terminate) counts as NaN.
+    """
+    means, stds = [], []
+    for model, policy in models_and_policies:
+        try:
+            start = exact.start_return(model, policy, gamma)
+            means.append(start.mean)
+            stds.append(start.std)
+        except ValueError:
+            means.append(float("nan"))
+            stds.append(float("nan"))
+    return {"exact_start_return_mean": float(np.mean(means)), "exact_start_return_std": float(np.mean(stds))}

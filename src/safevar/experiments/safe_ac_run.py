@@ -19,11 +19,19 @@ from typing import Any
 
 import numpy as np
 
-from safevar import __version__, exact
-from safevar.analysis.metrics import across_trial_std, window_mean
+from safevar.analysis.metrics import window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel
-from safevar.experiments.rundir import add_env_arguments, model_from_args, psi_label, psi_slug, staged_run
+from safevar.experiments.rundir import (
+    add_env_arguments,
+    config_record,
+    exact_summary,
+    learning_summary,
+    model_from_args,
+    psi_label,
+    psi_slug,
+    staged_run,
+)
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_ac
 from safevar.tabular.evaluation import sample_rollouts
@@ -80,15 +88,10 @@ def run_sweep(
     """Train every config, measure, and write the run directory; returns the summary."""
     env_kwargs = env_kwargs or {}
     with staged_run(out, overwrite) as stage:
-        config_json = {
-            "algorithm": "safe-ac",
-            "safevar_version": __version__,
-            "env": env,
-            "env_kwargs": env_kwargs,
-            "config": {**config_to_dict(configs[0]), "psi": [c.psi for c in configs]},
-            "test_episodes": test_episodes,
-        }
-        write_json(stage / "config.json", config_json)
+        record = config_record(
+            "safe-ac", config_to_dict(configs[0]), [c.psi for c in configs], env, env_kwargs, test_episodes
+        )
+        write_json(stage / "config.json", record)
         results, runs = [], []
         for config in configs:
             result = safe_ac.train(config, model, progress=progress)
@@ -124,26 +127,13 @@ def summarise(result: safe_ac.Result, rollouts) -> dict:
     """One summary.json entry: the paper's statistics over the last 100 episodes, the test-phase frozen fraction,
     and the exact mean and std of the start-state return of each trial's final policy, averaged over trials."""
     config, model = result.config, result.model
-    exact_mean, exact_std = [], []
-    for policy in result.policy:
-        try:
-            sr = exact.start_return(model, policy, config.gamma)
-            exact_mean.append(sr.mean)
-            exact_std.append(sr.std)
-        except ValueError:  # gamma = 1 and a policy that may never terminate: no finite exact figure
-            exact_mean.append(float("nan"))
-            exact_std.append(float("nan"))
     return {
         "psi": config.psi,
         "trials": config.trials,
         "episodes": config.episodes,
-        "mean_return_last100": window_mean(result.returns),
-        "across_trial_std_last100": across_trial_std(result.returns),
-        "mean_discounted_return_last100": window_mean(result.discounted_returns),
-        "across_trial_std_discounted_last100": across_trial_std(result.discounted_returns),
+        **learning_summary(result.returns, result.discounted_returns),
         "frozen_visit_fraction": float(rollouts.frozen_visit_fraction.mean()),
-        "exact_start_return_mean": float(np.mean(exact_mean)),
-        "exact_start_return_std": float(np.mean(exact_std)),
+        **exact_summary(((model, policy) for policy in result.policy), config.gamma),
         "transitions": int(result.steps.sum()),
         "seconds": round(result.seconds, 4),
         "lr_critic": config.critic_lr,

@@ -26,12 +26,18 @@ from typing import Any
 
 import numpy as np
 
-from safevar import __version__, exact
-from safevar.analysis.metrics import across_trial_std, window_mean
+from safevar.analysis.metrics import window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs import ENV_ID
 from safevar.envs.model import TabularModel, make_model
-from safevar.experiments.rundir import add_env_arguments, model_from_args, staged_run
+from safevar.experiments.rundir import (
+    add_env_arguments,
+    config_record,
+    exact_summary,
+    learning_summary,
+    model_from_args,
+    staged_run,
+)
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_oc
 
@@ -113,17 +119,11 @@ def run_sweep(
     """Train every config, measure, and write the run directory; returns the summary."""
     env_kwargs = env_kwargs or {}
     with staged_run(out, overwrite) as stage:
-        write_json(
-            stage / "config.json",
-            {
-                "algorithm": "safe-oc",
-                "safevar_version": __version__,
-                "env": env,
-                "env_kwargs": env_kwargs,
-                "config": {**config_to_dict(configs[0]), "psi": [config_to_dict(c)["psi"] for c in configs]},
-                "test_episodes": test_episodes,
-            },
-        )
+        record = config_record(
+            "safe-oc", config_to_dict(configs[0]), [config_to_dict(c)["psi"] for c in configs], env, env_kwargs,
+            test_episodes,
+        )  # fmt: skip
+        write_json(stage / "config.json", record)
         results, runs = [], []
         for config in configs:
             result = safe_oc.train(config, model, progress=progress)
@@ -164,43 +164,23 @@ def run_sweep(
     return summary
 
 
-def exact_start_returns(result: safe_oc.Result) -> tuple[np.ndarray, np.ndarray]:
-    """Per trial: exact mean and std of the discounted start return of the final options.
-
-    The options induce a flat policy ``pi(a|s, w)`` on the MDP over ``z = (s, w)`` of
-    :func:`safevar.tabular.safe_oc.option_model` (transitions include each option's termination and the policy over
-    options' choice), which is Markov in ``z``; :func:`safevar.exact.start_return` solves it exactly.
-    NaN where no finite figure exists (gamma = 1 and options that may never terminate).
-    """
-    means, stds = [], []
-    for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True):
-        try:
-            sr = exact.start_return(safe_oc.option_model(result.model, beta, mu), safe_oc.flat_policy(pi),
-                                    result.config.gamma)  # fmt: skip
-            means.append(sr.mean)
-            stds.append(sr.std)
-        except ValueError:
-            means.append(float("nan"))
-            stds.append(float("nan"))
-    return np.array(means), np.array(stds)
-
-
 def summarise(result: safe_oc.Result, rollouts: safe_oc.Rollouts) -> dict:
     """One summary.json entry: the fields of safe-ac's (last 100 training episodes, test-phase frozen fraction,
     exact start return of each trial's final options averaged over trials) plus the option statistics."""
     config = result.config
-    exact_mean, exact_std = exact_start_returns(result)
+    # The options induce a flat policy pi(a|s, w) on the MDP over z = (s, w) of safe_oc.option_model (transitions
+    # include each option's termination and the policy over options' choice), which is Markov in z: exact.
+    option_models = (
+        (safe_oc.option_model(result.model, beta, mu), safe_oc.flat_policy(pi))
+        for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
+    )
     return {
         "psi": config_to_dict(config)["psi"],
         "trials": config.trials,
         "episodes": config.episodes,
-        "mean_return_last100": window_mean(result.returns),
-        "across_trial_std_last100": across_trial_std(result.returns),
-        "mean_discounted_return_last100": window_mean(result.discounted_returns),
-        "across_trial_std_discounted_last100": across_trial_std(result.discounted_returns),
+        **learning_summary(result.returns, result.discounted_returns),
         "frozen_visit_fraction": float(rollouts.frozen_visit_fraction.mean()),
-        "exact_start_return_mean": float(np.mean(exact_mean)),
-        "exact_start_return_std": float(np.mean(exact_std)),
+        **exact_summary(option_models, config.gamma),
         "transitions": int(result.steps.sum()),
         "seconds": round(result.seconds, 4),
         "option_switches_per_episode": window_mean(result.option_switches),
