@@ -32,6 +32,7 @@ reproduce: install
 
 bench: install
 	$(BIN)/python benchmarks/bench_tabular.py
+	$(BIN)/python benchmarks/bench_safe_oc.py
 
 clean:
 	rm -rf $(VENV) results .pytest_cache
