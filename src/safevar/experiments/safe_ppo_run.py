@@ -59,7 +59,7 @@ def trial_dir(out: Path, psi: float, trial: int) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from safevar.deep.safe_ppo import Config
+    from safevar.deep.safe_ppo import Config, make_vector_env
 
     out: Path = args.out
     if args.resume:
@@ -89,6 +89,9 @@ def run(args: argparse.Namespace) -> int:
         for psi in psis:  # validate every config before anything starts
             config_from_args(Config, args, psi=psi)
         base = config_from_args(Config, args, psi=psis[0])
+        make_vector_env(
+            dataclasses.replace(base, async_envs=False), num_envs=1
+        ).close()  # a bad env fails here
         write_json(out / SWEEP_FILE, {"config": config_to_dict(base), "psi": psis, "trials": trials})
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if workers < 1:

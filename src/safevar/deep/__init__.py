@@ -1,0 +1,1 @@
+"""Deep agents: Safe PPO for continuous control (:mod:`safevar.deep.safe_ppo`)."""
