@@ -549,10 +549,13 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a bad file; all mean the same to a user
-        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise ValueError(f"{path} is not a readable Safe PPO checkpoint ({first[:160]})") from None
+        with warnings.catch_warnings():  # torch warns about foreign pickle protocols before refusing them
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # torch raises many types for a bad file, with long advice; all mean the same to a user
+        raise ValueError(
+            f"{path} is not a readable Safe PPO checkpoint (corrupt, truncated, or not a file of plain tensors)"
+        ) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a Safe PPO checkpoint (no '{CHECKPOINT_FORMAT}' format tag)")
     if ckpt.get("version") != CHECKPOINT_VERSION:
