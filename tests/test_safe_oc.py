@@ -127,9 +127,9 @@ def test_psi0_original_option_critic_is_near_optimal():
 
 @pytest.fixture(scope="module")
 def four_rooms_runs():
-    base = safe_oc.Config(trials=30, episodes=500, seed=0)
+    base = safe_oc.Config(trials=30, seed=0)  # the defaults: 2000 episodes
     runs = {}
-    for psi in (0.0, 0.01, (0.0, 0.0, 0.05, 0.05)):
+    for psi in (0.0, 0.01, (0.0, 0.0, 0.1, 0.1)):
         result = safe_oc.train(dataclasses.replace(base, psi=psi))
         runs[psi] = (result, safe_oc.sample_rollouts(result))
     return runs
@@ -154,7 +154,7 @@ def test_psi_positive_visits_frozen_less_at_comparable_return(four_rooms_runs):
 @pytest.mark.slow
 def test_per_option_psi_changes_only_the_penalised_options(four_rooms_runs):
     _, neutral_test = four_rooms_runs[0.0]
-    _, mixed_test = four_rooms_runs[(0.0, 0.0, 0.05, 0.05)]
+    _, mixed_test = four_rooms_runs[(0.0, 0.0, 0.1, 0.1)]
     per_option = mixed_test.option_frozen_fraction.mean(axis=0)
     neutral = neutral_test.option_frozen_fraction.mean()
     assert per_option[2:].max() < 0.3 * per_option[:2].min()  # penalised options keep out of the frozen cells

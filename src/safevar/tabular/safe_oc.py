@@ -51,7 +51,8 @@ Defaults: the Option-Critic tabular four-rooms settings where they work here (4 
 all tables start at zero, 100 trials), and these changes, chosen by small sweeps (40 trials each) so that psi = 0
 learns the task and the paper's effect shows in a run of seconds: lr_critic 0.25 instead of 0.5, lr_intra 0.1
 instead of 0.25 and temperature 0.1 instead of 0.01 (with the frozen cells' N(0, 8^2) rewards, lr 0.5 and
-temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.1, lr_kappa 0.05 and
+temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.05 (0.1 avoids the frozen
+cells more but makes the safe options dither next to the goal), lr_kappa 0.05 and
 option_temperature 1 for the policy over options, 2000 episodes (at 500, psi = 0 still takes ~65 steps an
 episode; at 2000, ~31), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales the
 penalty past the goal's value: measured here, the agent then rarely reaches the goal).
@@ -102,7 +103,7 @@ class Config:
     lr_critic: float = arg(
         0.25, "step size of Q_Omega and Q_U (Option-Critic: 0.5; noisy frozen rewards want less)"
     )
-    lr_sigma: float = arg(0.1, "step size of the variance critic sigma")
+    lr_sigma: float = arg(0.05, "step size of the variance critic sigma")
     lr_intra: float = arg(0.1, "step size of the intra-option policies (Option-Critic: 0.25); 0 freezes them")
     lr_term: float = arg(0.25, "step size of the terminations (Option-Critic: 0.25); 0 freezes them")
     lr_kappa: float = arg(
