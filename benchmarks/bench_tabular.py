@@ -13,6 +13,7 @@ import dataclasses
 import time
 
 import numba
+import numpy as np
 
 import safevar  # noqa: F401
 from safevar.tabular import safe_ac
@@ -29,7 +30,9 @@ def main() -> None:
     parser.add_argument(
         "--reference-episodes", type=int, default=30, help="episodes per trial of the reference run"
     )
-    parser.add_argument("--repeats", type=int, default=3, help="fast-kernel repeats (the best is reported)")
+    parser.add_argument(
+        "--repeats", type=int, default=5, help="fast-kernel repeats (median, min and max reported)"
+    )
     args = parser.parse_args()
     safe_ac.train(safe_ac.Config(trials=2, episodes=2))  # compile (or load the cache) outside the timing
     safe_ac.train(safe_ac.Config(trials=2, episodes=2, variance="indirect"))
@@ -39,17 +42,20 @@ def main() -> None:
             for psi in (0.0, 0.1):
                 config = safe_ac.Config(psi=psi, variance=variance, traces=traces)
                 fast = [measure(config) for _ in range(args.repeats)]
-                steps, seconds = max(fast, key=lambda r: r[0] / r[1])
+                steps = fast[0][0]  # the same in every repeat: same config and seed
+                fast_rates = sorted(n / s for n, s in fast)
                 ref_config = dataclasses.replace(config, trials=2, episodes=args.reference_episodes)
                 ref_steps, ref_seconds = measure(ref_config, reference=True)
-                rows.append((variance, traces, psi, steps, seconds, steps / seconds, ref_steps / ref_seconds))
+                rows.append((variance, traces, psi, steps, fast_rates, ref_steps / ref_seconds))
     print(f"numba {numba.__version__}, {numba.config.NUMBA_NUM_THREADS} threads")
-    print(f"{'variance':>9} {'traces':>6} {'psi':>4} {'transitions':>12} {'s':>6} {'fast M/s':>9} "
+    print(f"fast kernel: median (min-max) of {args.repeats} runs of the whole batch; reference: one run")
+    print(f"{'variance':>9} {'traces':>6} {'psi':>4} {'transitions':>12} {'fast M/s':>9} {'min-max':>11} "
           f"{'ref k/s':>8} {'ratio':>7}")  # fmt: skip
-    for variance, traces, psi, steps, seconds, fast_rate, ref_rate in rows:
+    for variance, traces, psi, steps, fast_rates, ref_rate in rows:
+        median = float(np.median(fast_rates))
         print(
-            f"{variance:>9} {traces!s:>6} {psi:>4g} {steps:>12,d} {seconds:>6.2f} {fast_rate / 1e6:>9.2f} "
-            f"{ref_rate / 1e3:>8.1f} {fast_rate / ref_rate:>7.0f}"
+            f"{variance:>9} {traces!s:>6} {psi:>4g} {steps:>12,d} {median / 1e6:>9.2f} "
+            f"{fast_rates[0] / 1e6:>5.1f}-{fast_rates[-1] / 1e6:<5.1f} {ref_rate / 1e3:>8.1f} {median / ref_rate:>7.0f}"
         )
 
 
