@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import matplotlib
 
@@ -136,14 +136,4 @@ def state_heatmap(
             ax.text(j, i, "G", ha="center", va="center", fontsize=10, weight="bold", color="darkgreen")
     _grid_style(ax, rows, cols)
     ax.set_title(title)
-    return ax
-
-
-def bar_chart(labels: Sequence[str], values: Sequence[float], *, ax=None, title: str = "", ylabel: str = ""):
-    ax = _axes(ax)
-    ax.bar(range(len(values)), values, color=[colour(i) for i in range(len(values))])
-    ax.set_xticks(range(len(values)), labels)
-    ax.set_title(title)
-    ax.set_ylabel(ylabel)
-    ax.grid(axis="y", alpha=0.3)
     return ax

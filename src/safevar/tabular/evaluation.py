@@ -82,19 +82,3 @@ def _rollout_kernel(
             returns[t, ep] = ret
             discounted[t, ep] = disc
             lengths[t, ep] = k
-
-
-def sample_trajectory(
-    model: TabularModel, policy: NDArray, *, seed: int = 0, max_steps: int = 500
-) -> list[int]:
-    """One trajectory of states (start to end) from ``policy[S, A]``, for drawing on the map."""
-    rng = np.random.default_rng(seed)
-    s = int(rng.choice(model.n_states, p=model.start))
-    states = [s]
-    for _ in range(max_steps):
-        a = int(rng.choice(model.n_actions, p=policy[s]))
-        s = int(rng.choice(model.n_states, p=model.P[s, a]))
-        states.append(s)
-        if model.terminal[s]:
-            break
-    return states

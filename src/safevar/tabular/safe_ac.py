@@ -31,7 +31,6 @@ Choices the paper leaves open, and where this differs from the authors' code (RE
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -381,7 +380,3 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                     break
             steps[t] += lengths[t, ep]
     return _result(config, model, q_all, second_all, theta_all, outs, steps, time.perf_counter() - started)
-
-
-def with_psi(config: Config, psi: float) -> Config:
-    return dataclasses.replace(config, psi=psi)

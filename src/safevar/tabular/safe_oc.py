@@ -64,7 +64,6 @@ algorithm in plain Python; the tests hold the kernel to it step for step.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -582,10 +581,6 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                     break
             steps[t] += outs["episode_lengths"][t, ep]
     return _result(config, model, tables, outs, steps, time.perf_counter() - started)
-
-
-def with_psi(config: Config, psi: float | tuple[float, ...]) -> Config:
-    return dataclasses.replace(config, psi=psi)
 
 
 # ---------------------------------------------------------------------------------------------------------------
