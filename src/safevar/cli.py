@@ -27,7 +27,16 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("train", "safe-ppo"), "safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
     (("evaluate",), "safevar.experiments.evaluate_run", "evaluate a saved Safe PPO run: mean, std, CVaR"),
     (("reproduce",), "safevar.experiments.reproduce", "reproduce the paper's figures (fig1, oc, or all)"),
+    (("sweep",), "safevar.experiments.sweep", "run a sweep file: a grid of configs, local pool or Ray"),
+    (("status",), "safevar.experiments.status", "list each job of a sweep: done, running, failed or pending"),
+    (("report",), "safevar.experiments.report", "report.md and figures with bootstrap intervals and tests"),
 ]
+
+# Modules of the optional extras: a command that needs a missing one ends with how to install it.
+EXTRAS = {
+    "torch": "deep", "mujoco": "deep", "tensorboard": "deep", "ray": "ray", "rliable": "stats", "arch": "stats",
+    "scipy": "stats", "pandas": "stats",
+}  # fmt: skip
 
 GROUPS = {"train": "train an agent (writes a run directory)"}
 
@@ -72,16 +81,39 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(argv)
+    try:
+        parser = build_parser(argv)
+    except ModuleNotFoundError as exc:  # a command whose flags come from an optional extra's config
+        return _missing(exc)
     args = parser.parse_args(argv)
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
+    except ModuleNotFoundError as exc:
+        return _missing(exc)
     except KeyboardInterrupt:
         print("safevar: interrupted; results already written are kept", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
         print(f"safevar: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        from safevar.experiments.sweep import JobsFailed
+
+        if not isinstance(exc, JobsFailed):
+            raise
+        print(f"safevar: {_one_line(exc)}", file=sys.stderr)
+        return 1
+
+
+def _missing(exc: ModuleNotFoundError) -> int:
+    """One line saying which extra to install, for a module of an optional extra; anything else is a bug."""
+    top = (exc.name or "").split(".")[0]
+    if top not in EXTRAS:
+        raise exc
+    extra = EXTRAS[top]
+    print(f"safevar: error: this command needs {top}, which is not installed: pip install 'safevar[{extra}]'",
+          file=sys.stderr)  # fmt: skip
+    return 2
 
 
 def _one_line(exc: BaseException) -> str:

@@ -1,5 +1,8 @@
 """``safevar reproduce [fig1|oc|all]``: the paper's experiments with the paper's settings.
 
+Each target is data: a sweep file shipped in the package (``safevar/experiments/sweeps/reproduce-<target>.toml``,
+also runnable with ``safevar sweep reproduce-fig1``), run here in this process into a staged run directory.
+
 - ``fig1``: Safe Actor-Critic in Four Rooms, psi in {0, 0.05, 0.1}, 50 trials x 2000 episodes (Fig. 1).
 - ``oc``: Safe Option-Critic in Four Rooms (Figs. 2, 4 and 5).
 - ``all`` (the default, and ``make reproduce``): both, in ``DIR/fig1`` and ``DIR/oc``.
@@ -11,12 +14,11 @@ it (only after the new run has finished).
 from __future__ import annotations
 
 import argparse
+import importlib
+import shutil
 from pathlib import Path
 
-from safevar.envs import ENV_ID
-from safevar.envs.model import make_model
-from safevar.experiments import safe_ac_run
-from safevar.tabular import safe_ac
+from safevar.experiments.rundir import staged_run
 
 TARGETS = ("fig1", "oc", "all")
 
@@ -31,18 +33,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def fig1(out: Path, progress: bool = True) -> dict:
-    configs = [safe_ac.Config(psi=psi) for psi in safe_ac_run.PAPER_PSIS]
-    model = make_model(ENV_ID)
-    summary = safe_ac_run.run_sweep(configs, model, out, env=ENV_ID, overwrite=_ours(out), progress=progress)
-    safe_ac_run.print_summary(summary, out)
+def run_target(target: str, out: Path, progress: bool = True, overwrite: bool = False) -> dict:
+    """Run the shipped sweep ``reproduce-<target>.toml`` (one experiment) into the run directory ``out``."""
+    from safevar.experiments import algorithms, sweep
+
+    name = f"reproduce-{target}.toml"
+    (experiment,) = sweep.parse(sweep.shipped_sweep(name), name).experiments
+    with staged_run(out, overwrite) as stage:
+        summary = sweep.run_here(experiment, stage, stage / ".jobs", progress=progress)
+        shutil.rmtree(stage / ".jobs")
+    importlib.import_module(algorithms.REGISTRY[experiment.algorithm]).print_summary(summary, out)
     return summary
 
 
-def oc(out: Path, progress: bool = True) -> dict:
-    from safevar.experiments import safe_oc_run
+def fig1(out: Path, progress: bool = True) -> dict:
+    return run_target("fig1", out, progress=progress, overwrite=_ours(out))
 
-    return safe_oc_run.reproduce_oc(out, progress=progress, overwrite=_ours(out))
+
+def oc(out: Path, progress: bool = True) -> dict:
+    return run_target("oc", out, progress=progress, overwrite=_ours(out))
 
 
 def _ours(out: Path) -> bool:

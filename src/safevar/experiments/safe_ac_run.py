@@ -13,15 +13,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.analysis.metrics import window_mean
+from safevar.analysis.metrics import last_window, window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
-from safevar.envs.model import TabularModel
+from safevar.envs.model import TabularModel, make_model
+from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.rundir import (
     add_env_arguments,
     config_record,
@@ -34,7 +37,7 @@ from safevar.experiments.rundir import (
 )
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_ac
-from safevar.tabular.evaluation import sample_rollouts
+from safevar.tabular.evaluation import Rollouts, sample_rollouts
 
 PAPER_PSIS = (0.0, 0.05, 0.1)
 TEST_EPISODES = 100
@@ -85,42 +88,127 @@ def run_sweep(
     test_episodes: int = TEST_EPISODES,
     progress: bool = True,
 ) -> dict:
-    """Train every config, measure, and write the run directory; returns the summary."""
+    """Train every config (one job each, in this process), measure, and write the run directory; returns the
+    summary."""
+    from safevar.experiments import sweep
+
     env_kwargs = env_kwargs or {}
+    _MODELS[_model_key(env, env_kwargs)] = model
+    experiment = sweep.Experiment(
+        "safe-ac", "safe-ac", env, env_kwargs, {"test_episodes": test_episodes},
+        [(config_to_dict(c), {"psi": c.psi}) for c in configs],
+    )  # fmt: skip
     with staged_run(out, overwrite) as stage:
-        record = config_record(
-            "safe-ac", config_to_dict(configs[0]), [c.psi for c in configs], env, env_kwargs, test_episodes
-        )
-        write_json(stage / "config.json", record)
-        results, runs = [], []
-        for config in configs:
-            result = safe_ac.train(config, model, progress=progress)
-            rollouts = sample_rollouts(
-                model,
-                result.policy,
-                test_episodes,
-                seed=config.seed,
-                gamma=config.gamma,
-                max_steps=config.max_steps,
-            )
-            runs.append(summarise(result, rollouts))
-            results.append((result, rollouts))
-        write_npz(
-            stage / "returns.npz",
-            psi=np.array([c.psi for c in configs]),
-            returns=np.stack([r.returns for r, _ in results]),
-            discounted_returns=np.stack([r.discounted_returns for r, _ in results]),
-            episode_lengths=np.stack([r.episode_lengths for r, _ in results]),
-            frozen_steps=np.stack([r.frozen_steps for r, _ in results]),
-            q=np.stack([r.q for r, _ in results]),
-            sigma=np.stack([r.sigma for r, _ in results]),
-            policy=np.stack([r.policy for r, _ in results]),
-            test_visits=np.stack([ro.visits for _, ro in results]),
-        )
-        summary = {"algorithm": "safe-ac", "env": env, "runs": runs}
-        write_json(stage / "summary.json", summary)
-        draw_figures(stage, model, results)
+        summary = sweep.run_here(experiment, stage, stage / ".jobs", progress=progress)
+        shutil.rmtree(stage / ".jobs")
     return summary
+
+
+# ------------------------------------------------------------------------------- the algorithm, for the sweeps
+_MODELS: dict[tuple[str, str], TabularModel] = {}
+
+
+def _model_key(env: str, env_kwargs: dict[str, Any]) -> tuple[str, str]:
+    return env, json.dumps(env_kwargs, sort_keys=True)
+
+
+def model_for(env: str, env_kwargs: dict[str, Any]) -> TabularModel:
+    """The environment's tabular model, built once per process."""
+    key = _model_key(env, env_kwargs)
+    if key not in _MODELS:
+        _MODELS[key] = make_model(env, **env_kwargs)
+    return _MODELS[key]
+
+
+def run_job(job: JobSpec, config: safe_ac.Config, workdir: Path, progress: Any) -> tuple[dict, dict]:
+    """One job: all the trials of one config in one compiled batch, then the test rollouts of every trial."""
+    model = model_for(job.env, job.env_kwargs)
+    result = safe_ac.train(config, model, progress=bool(progress))
+    rollouts = sample_rollouts(
+        model,
+        result.policy,
+        job.options["test_episodes"],
+        seed=config.seed,
+        gamma=config.gamma,
+        max_steps=config.max_steps,
+    )
+    arrays = {**pack(result, "result."), **pack(rollouts, "rollouts."), "seconds": np.array(result.seconds)}
+    return arrays, {}
+
+
+def load_point(point: Point, model: TabularModel) -> tuple[safe_ac.Result, Rollouts]:
+    """The ``(Result, Rollouts)`` of a finished point, rebuilt from its job's arrays."""
+    arrays = point.arrays[0]
+    result = unpack(safe_ac.Result, arrays, "result.", config=point.config, seed=point.config.seed,
+                    seconds=float(arrays["seconds"]), model=model)  # fmt: skip
+    return result, unpack(Rollouts, arrays, "rollouts.")
+
+
+def point_labels(points: list[Point]) -> list[tuple[str, str]] | None:
+    """Labels and file-name slugs of points that differ in more than psi (None: psi alone tells them apart)."""
+    from safevar.experiments.sweep import slug
+
+    if all(set(p.values) <= {"psi"} for p in points) and len({p.config.psi for p in points}) == len(points):
+        return None
+    return [(", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in p.values.items()),
+             slug(p.values)) for p in points]  # fmt: skip
+
+
+def write_outputs(out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool) -> dict:
+    """config.json, returns.npz and the figures of finished points; returns the summary (``summary.json``)."""
+    env = env or safe_ac.DEFAULT_ENV
+    model = model_for(env, env_kwargs)
+    configs = [p.config for p in points]
+    test_episodes = options["test_episodes"]
+    record = config_record(
+        "safe-ac", config_to_dict(configs[0]), [c.psi for c in configs], env, env_kwargs, test_episodes
+    )
+    if any(set(p.values) - {"psi"} for p in points):
+        record["points"] = [config_to_dict(c) for c in configs]
+    write_json(out / "config.json", record)
+    results = [load_point(p, model) for p in points]
+    runs = [summarise(result, rollouts) for result, rollouts in results]
+    write_npz(
+        out / "returns.npz",
+        psi=np.array([c.psi for c in configs]),
+        returns=np.stack([r.returns for r, _ in results]),
+        discounted_returns=np.stack([r.discounted_returns for r, _ in results]),
+        episode_lengths=np.stack([r.episode_lengths for r, _ in results]),
+        frozen_steps=np.stack([r.frozen_steps for r, _ in results]),
+        q=np.stack([r.q for r, _ in results]),
+        sigma=np.stack([r.sigma for r, _ in results]),
+        policy=np.stack([r.policy for r, _ in results]),
+        test_visits=np.stack([ro.visits for _, ro in results]),
+    )
+    draw_figures(out, model, results, point_labels(points))
+    return {"algorithm": "safe-ac", "env": env, "runs": runs}
+
+
+def report_data(point: Point) -> ReportData:
+    """Discounted return per episode; final score: the mean over the last 100 episodes of each trial."""
+    arrays = point.arrays[0]
+    curves = arrays["result.discounted_returns"]
+    return ReportData(curves=curves, final=last_window(curves).mean(axis=1), x=np.arange(1, curves.shape[1] + 1),
+                      x_label="episode", y_label="discounted return", spread=last_window(curves),
+                      rollouts=arrays["rollouts.discounted_returns"])  # fmt: skip
+
+
+def check(config: safe_ac.Config, env: str, env_kwargs: dict, options: dict) -> None:
+    if options["test_episodes"] < 1:
+        raise ValueError(f"test_episodes must be >= 1, got {options['test_episodes']}")
+    model_for(env or safe_ac.DEFAULT_ENV, env_kwargs)  # an unknown env or a bad map fails here
+
+
+ALGORITHM = Algorithm(
+    name="safe-ac",
+    config_class=lambda: safe_ac.Config,
+    run_job=run_job,
+    write_outputs=write_outputs,
+    report=report_data,
+    options={"test_episodes": TEST_EPISODES},
+    check=check,
+    default_env=safe_ac.DEFAULT_ENV,
+)
 
 
 def summarise(result: safe_ac.Result, rollouts) -> dict:
@@ -143,12 +231,15 @@ def summarise(result: safe_ac.Result, rollouts) -> dict:
     }
 
 
-def draw_figures(out: Path, model: TabularModel, results: list) -> None:
+def draw_figures(out: Path, model: TabularModel, results: list, labels: list | None = None) -> None:
+    """The figures; ``labels`` gives each result's (label, file-name slug) when psi alone does not tell them apart."""
     import matplotlib.pyplot as plt
 
     from safevar.analysis import plots
 
-    curves = {psi_label(r.config.psi): r.discounted_returns for r, _ in results}
+    labels = labels or [(psi_label(r.config.psi), psi_slug(r.config.psi)) for r, _ in results]
+    label_of = {id(r): pair for (r, _), pair in zip(results, labels, strict=True)}
+    curves = {label_of[id(r)][0]: r.discounted_returns for r, _ in results}
     trials, episodes = results[0][0].returns.shape
     fig, ax = plt.subplots(figsize=(7, 4.5))
     plots.learning_curves(
@@ -168,9 +259,9 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
             model,
             result.policy[0],
             ax=ax,
-            title=f"Policy of trial 0, {psi_label(result.config.psi)} (frozen in red)",
+            title=f"Policy of trial 0, {label_of[id(result)][0]} (frozen in red)",
         )
-        save_figure(fig, out / f"policy_{psi_slug(result.config.psi)}.png")
+        save_figure(fig, out / f"policy_{label_of[id(result)][1]}.png")
     vmax = max(float(ro.visits.sum(axis=0).max()) for _, ro in results)
     for result, rollouts in results:
         fig, ax = plt.subplots(figsize=(6.5, 6))
@@ -179,10 +270,10 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
             rollouts.visits.sum(axis=0),
             ax=ax,
             vmax=vmax,
-            title=f"Test-phase visits, {psi_label(result.config.psi)}: frozen fraction "
+            title=f"Test-phase visits, {label_of[id(result)][0]}: frozen fraction "
             f"{rollouts.frozen_visit_fraction.mean():.3f}",
         )
-        save_figure(fig, out / f"visitation_{psi_slug(result.config.psi)}.png")
+        save_figure(fig, out / f"visitation_{label_of[id(result)][1]}.png")
 
 
 def print_summary(summary: dict, out: Path, file=None) -> None:

@@ -20,16 +20,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.analysis.metrics import window_mean
+from safevar.analysis.metrics import last_window, window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
-from safevar.envs import ENV_ID
 from safevar.envs.model import TabularModel, make_model
+from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.rundir import (
     add_env_arguments,
     config_record,
@@ -97,12 +99,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def reproduce_oc(out_dir: str | Path, progress: bool = True, overwrite: bool = False) -> dict:
-    """The paper's Safe OC setting: Four Rooms, 4 options, psi 0 and 0.01, 100 trials of the default config."""
-    out = Path(out_dir)
-    configs = [safe_oc.Config(psi=psi) for psi in PAPER_PSIS]
-    summary = run_sweep(configs, make_model(ENV_ID), out, env=ENV_ID, overwrite=overwrite, progress=progress)
-    print_summary(summary, out)
-    return summary
+    """The paper's Safe OC setting: Four Rooms, 4 options, psi 0 and 0.01, 100 trials of the default config
+    (the shipped sweep ``reproduce-oc.toml``)."""
+    from safevar.experiments import reproduce
+
+    return reproduce.run_target("oc", Path(out_dir), progress=progress, overwrite=overwrite)
 
 
 def run_sweep(
@@ -116,52 +117,129 @@ def run_sweep(
     test_episodes: int = TEST_EPISODES,
     progress: bool = True,
 ) -> dict:
-    """Train every config, measure, and write the run directory; returns the summary."""
+    """Train every config (one job each, in this process), measure, and write the run directory; returns the
+    summary."""
+    from safevar.experiments import sweep
+
     env_kwargs = env_kwargs or {}
+    _MODELS[_model_key(env, env_kwargs)] = model
+    experiment = sweep.Experiment(
+        "safe-oc", "safe-oc", env, env_kwargs, {"test_episodes": test_episodes},
+        [(config_to_dict(c), {"psi": config_to_dict(c)["psi"]}) for c in configs],
+    )  # fmt: skip
     with staged_run(out, overwrite) as stage:
-        record = config_record(
-            "safe-oc", config_to_dict(configs[0]), [config_to_dict(c)["psi"] for c in configs], env, env_kwargs,
-            test_episodes,
-        )  # fmt: skip
-        write_json(stage / "config.json", record)
-        results, runs = [], []
-        for config in configs:
-            result = safe_oc.train(config, model, progress=progress)
-            rollouts = safe_oc.sample_rollouts(result, test_episodes)
-            runs.append(summarise(result, rollouts))
-            results.append((result, rollouts))
-        stack = lambda name: np.stack([getattr(r, name) for r, _ in results])  # noqa: E731
-        write_npz(
-            stage / "returns.npz",
-            psi=np.stack([c.psi_per_option for c in configs]),
-            **{
-                name: stack(name)
-                for name in (
-                    "returns",
-                    "discounted_returns",
-                    "abs_td_errors",
-                    "option_switches",
-                    "episode_lengths",
-                    "frozen_steps",
-                    "theta",
-                    "nu",
-                    "kappa",
-                    "q_u",
-                    "q_omega",
-                    "sigma",
-                    "intra_policy",
-                    "termination",
-                    "option_policy",
-                )
-            },  # fmt: skip
-            test_visits=np.stack([ro.visits for _, ro in results]),
-            test_trajectory_states=np.stack([ro.trajectory_states for _, ro in results]),
-            test_trajectory_options=np.stack([ro.trajectory_options for _, ro in results]),
-        )
-        summary = {"algorithm": "safe-oc", "env": env, "runs": runs}
-        write_json(stage / "summary.json", summary)
-        draw_figures(stage, model, results)
+        summary = sweep.run_here(experiment, stage, stage / ".jobs", progress=progress)
+        shutil.rmtree(stage / ".jobs")
     return summary
+
+
+# ------------------------------------------------------------------------------- the algorithm, for the sweeps
+_MODELS: dict[tuple[str, str], TabularModel] = {}
+
+
+def _model_key(env: str, env_kwargs: dict[str, Any]) -> tuple[str, str]:
+    return env, json.dumps(env_kwargs, sort_keys=True)
+
+
+def model_for(env: str, env_kwargs: dict[str, Any]) -> TabularModel:
+    """The environment's tabular model, built once per process."""
+    key = _model_key(env, env_kwargs)
+    if key not in _MODELS:
+        _MODELS[key] = make_model(env, **env_kwargs)
+    return _MODELS[key]
+
+
+def run_job(job: JobSpec, config: safe_oc.Config, workdir: Path, progress: Any) -> tuple[dict, dict]:
+    """One job: all the trials of one config in one compiled batch, then the test rollouts of every trial."""
+    model = model_for(job.env, job.env_kwargs)
+    result = safe_oc.train(config, model, progress=bool(progress))
+    rollouts = safe_oc.sample_rollouts(result, job.options["test_episodes"])
+    arrays = {**pack(result, "result."), **pack(rollouts, "rollouts."), "seconds": np.array(result.seconds)}
+    return arrays, {}
+
+
+def load_point(point: Point, model: TabularModel) -> tuple[safe_oc.Result, safe_oc.Rollouts]:
+    """The ``(Result, Rollouts)`` of a finished point, rebuilt from its job's arrays."""
+    arrays = point.arrays[0]
+    result = unpack(safe_oc.Result, arrays, "result.", config=point.config, seed=point.config.seed,
+                    seconds=float(arrays["seconds"]), model=model)  # fmt: skip
+    return result, unpack(safe_oc.Rollouts, arrays, "rollouts.")
+
+
+def write_outputs(out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool) -> dict:
+    """config.json, returns.npz and the figures of finished points; returns the summary (``summary.json``)."""
+    env = env or safe_oc.DEFAULT_ENV
+    model = model_for(env, env_kwargs)
+    configs = [p.config for p in points]
+    test_episodes = options["test_episodes"]
+    record = config_record(
+        "safe-oc", config_to_dict(configs[0]), [config_to_dict(c)["psi"] for c in configs], env, env_kwargs,
+        test_episodes,
+    )  # fmt: skip
+    if any(set(p.values) - {"psi"} for p in points):
+        record["points"] = [config_to_dict(c) for c in configs]
+    write_json(out / "config.json", record)
+    results = [load_point(p, model) for p in points]
+    runs = [summarise(result, rollouts) for result, rollouts in results]
+    stack = lambda name: np.stack([getattr(r, name) for r, _ in results])  # noqa: E731
+    write_npz(
+        out / "returns.npz",
+        psi=np.stack([c.psi_per_option for c in configs]),
+        **{
+            name: stack(name)
+            for name in (
+                "returns",
+                "discounted_returns",
+                "abs_td_errors",
+                "option_switches",
+                "episode_lengths",
+                "frozen_steps",
+                "theta",
+                "nu",
+                "kappa",
+                "q_u",
+                "q_omega",
+                "sigma",
+                "intra_policy",
+                "termination",
+                "option_policy",
+            )
+        },  # fmt: skip
+        test_visits=np.stack([ro.visits for _, ro in results]),
+        test_trajectory_states=np.stack([ro.trajectory_states for _, ro in results]),
+        test_trajectory_options=np.stack([ro.trajectory_options for _, ro in results]),
+    )
+    from safevar.experiments.safe_ac_run import point_labels
+
+    draw_figures(out, model, results, point_labels(points))
+    return {"algorithm": "safe-oc", "env": env, "runs": runs}
+
+
+def report_data(point: Point) -> ReportData:
+    """Discounted return per episode; final score: the mean over the last 100 episodes of each trial."""
+    arrays = point.arrays[0]
+    curves = arrays["result.discounted_returns"]
+    return ReportData(curves=curves, final=last_window(curves).mean(axis=1), x=np.arange(1, curves.shape[1] + 1),
+                      x_label="episode", y_label="discounted return", spread=last_window(curves),
+                      rollouts=arrays["rollouts.discounted_returns"])  # fmt: skip
+
+
+def check(config: safe_oc.Config, env: str, env_kwargs: dict, options: dict) -> None:
+    if options["test_episodes"] < 1:
+        raise ValueError(f"test_episodes must be >= 1, got {options['test_episodes']}")
+    model_for(env or safe_oc.DEFAULT_ENV, env_kwargs)  # an unknown env or a bad map fails here
+
+
+ALGORITHM = Algorithm(
+    name="safe-oc",
+    config_class=lambda: safe_oc.Config,
+    run_job=run_job,
+    write_outputs=write_outputs,
+    report=report_data,
+    options={"test_episodes": TEST_EPISODES},
+    check=check,
+    default_env=safe_oc.DEFAULT_ENV,
+)
 
 
 def summarise(result: safe_oc.Result, rollouts: safe_oc.Rollouts) -> dict:
@@ -193,21 +271,25 @@ def summarise(result: safe_oc.Result, rollouts: safe_oc.Rollouts) -> dict:
     }
 
 
-def draw_figures(out: Path, model: TabularModel, results: list) -> None:
+def draw_figures(out: Path, model: TabularModel, results: list, labels: list | None = None) -> None:
+    """The figures; ``labels`` gives each result's (label, file-name slug) when psi alone does not tell them apart."""
     import matplotlib.pyplot as plt
 
     from safevar.analysis import option_plots, plots
+
+    labels = labels or [(psi_label(r.config.psi), psi_slug(r.config.psi)) for r, _ in results]
+    label_of = {id(r): pair for (r, _), pair in zip(results, labels, strict=True)}
 
     trials, episodes = results[0][0].returns.shape
     smoothing = max(1, episodes // 50)
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
     plots.learning_curves(
-        {psi_label(r.config.psi): r.discounted_returns for r, _ in results}, ax=axes[0],
+        {label_of[id(r)][0]: r.discounted_returns for r, _ in results}, ax=axes[0],
         title=f"Safe Option-Critic: discounted return ({trials} trials)", ylabel="discounted return",
         smoothing=smoothing,
     )  # fmt: skip
     plots.learning_curves(
-        {psi_label(r.config.psi): r.abs_td_errors for r, _ in results}, ax=axes[1],
+        {label_of[id(r)][0]: r.abs_td_errors for r, _ in results}, ax=axes[1],
         title="Sum of absolute TD errors per episode", ylabel="sum of |TD error|", smoothing=smoothing,
     )  # fmt: skip
     save_figure(fig, out / "fig4_learning_curves.png")
@@ -219,7 +301,7 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
     for ax, (result, rollouts) in zip(axes[0], results, strict=True):
         plots.state_heatmap(
             model, rollouts.visits.sum(axis=0), ax=ax, vmax=vmax, label=f"visits ({trials} trials)",
-            title=f"Test-phase visits, {psi_label(result.config.psi)}\nfrozen fraction "
+            title=f"Test-phase visits, {label_of[id(result)][0]}\nfrozen fraction "
             f"{rollouts.frozen_visit_fraction.mean():.3f} (frozen outlined)",
         )  # fmt: skip
     save_figure(fig, out / "fig2_visitation.png")
@@ -227,7 +309,7 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
     for ax, (result, rollouts) in zip(axes[0], results, strict=True):
         option_plots.option_trajectory(
             model, rollouts.trajectory_states[0], rollouts.trajectory_options[0], ax=ax,
-            title=f"Trajectory of trial 0, {psi_label(result.config.psi)}",
+            title=f"Trajectory of trial 0, {label_of[id(result)][0]}",
         )  # fmt: skip
     save_figure(fig, out / "fig5_trajectories.png")
     for result, _ in results:
@@ -239,9 +321,9 @@ def draw_figures(out: Path, model: TabularModel, results: list) -> None:
                 result.termination[0],
                 w,
                 ax=ax,
-                title=f"beta of option {w}, {psi_label(result.config.psi)}",
+                title=f"beta of option {w}, {label_of[id(result)][0]}",
             )
-        save_figure(fig, out / f"terminations_{psi_slug(result.config.psi)}.png")
+        save_figure(fig, out / f"terminations_{label_of[id(result)][1]}.png")
 
 
 def print_summary(summary: dict, out: Path, file=None) -> None:

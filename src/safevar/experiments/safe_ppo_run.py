@@ -1,15 +1,15 @@
-"""``safevar train safe-ppo``: Safe PPO trials for several psi in a local process pool, then the Fig. 3
-summary.
+"""``safevar train safe-ppo``: Safe PPO trials for several psi, one job per (psi, trial) on the local pool of
+:mod:`safevar.experiments.sweep`, then the Fig. 3 summary. This module is also Safe PPO's description of itself to
+the sweeps (:data:`ALGORITHM`).
 
 Layout of ``--out DIR``::
 
-    DIR/sweep.json                    the base config, the psi values and the number of trials (used by
-    --resume) DIR/psi-<psi>/trial-<k>/          one folder per (psi, trial); trial k uses seed + k for every
-    psi
+    DIR/sweep.json                    the base config, the psi values and the number of trials (used by --resume)
+    DIR/psi-<psi>/trial-<k>/          one folder per (psi, trial); trial k uses seed + k for every psi
         config.json  metrics.csv  episodes.csv  checkpoint.pt  tensorboard/
+    DIR/.jobs/                        each job's state: done.json once finished (see safevar.experiments.jobs)
     DIR/summary.json                  per psi: mean and across-trial std of the final score
-    DIR/score.png  DIR/score_std.png  the paper's Fig. 3: score vs steps with +-1 std bands; averaged std per
-    psi
+    DIR/score.png  DIR/score_std.png  the paper's Fig. 3: score vs steps with +-1 std bands; averaged std per psi
 
 The score is the mean raw return of the last 100 training episodes.
 """
@@ -20,13 +20,13 @@ import argparse
 import dataclasses
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
 from safevar.io import read_json, save_figure, write_json
 
 SWEEP_FILE = "sweep.json"
@@ -59,7 +59,8 @@ def trial_dir(out: Path, psi: float, trial: int) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from safevar.deep.safe_ppo import Config, make_vector_env
+    from safevar.deep.safe_ppo import Config
+    from safevar.experiments import sweep
 
     out: Path = args.out
     if args.resume:
@@ -69,10 +70,10 @@ def run(args: argparse.Namespace) -> int:
         given = [f.name for f in dataclasses.fields(Config) if getattr(args, f.name, None) is not None]
         if given or args.psi is not None or args.trials is not None:
             raise ValueError("--resume continues the run as it was configured; pass only --out and --workers")
-        sweep = read_json(sweep_path)
+        record = read_json(sweep_path)
         try:
-            base = config_from_dict(Config, sweep["config"])
-            psis, trials = [float(p) for p in sweep["psi"]], int(sweep["trials"])
+            base = config_from_dict(Config, record["config"])
+            psis, trials = [float(p) for p in record["psi"]], int(record["trials"])
         except (KeyError, TypeError) as exc:
             raise ValueError(f"{sweep_path} is not a Safe PPO sweep file ({exc})") from None
     else:
@@ -89,92 +90,148 @@ def run(args: argparse.Namespace) -> int:
         for psi in psis:  # validate every config before anything starts
             config_from_args(Config, args, psi=psi)
         base = config_from_args(Config, args, psi=psis[0])
-        make_vector_env(
-            dataclasses.replace(base, async_envs=False), num_envs=1
-        ).close()  # a bad env fails here
+        check(base, base.env, {}, {"trials": trials})  # a bad env fails here
         write_json(out / SWEEP_FILE, {"config": config_to_dict(base), "psi": psis, "trials": trials})
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
 
-    jobs = [
-        (dataclasses.replace(base, psi=psi, seed=base.seed + k), trial_dir(out, psi, k))
-        for k in range(trials)
-        for psi in psis
-    ]
-    _run_jobs(jobs, workers, args.resume)
-    summary = summarise(out, psis, trials)
+    experiment = sweep.Experiment(
+        "safe-ppo", "safe-ppo", base.env, {}, {"trials": trials},
+        [(config_to_dict(dataclasses.replace(base, psi=psi)), {"psi": psi}) for psi in psis],
+    )  # fmt: skip
+    summary = sweep.run_here(
+        experiment, out, out / JOBS_DIR, workdir_of=lambda e, i, values: str(out / f"psi-{values['psi']:g}"),
+        workers=min(workers, len(psis) * trials),
+    )  # fmt: skip
     _print_summary(summary)
     return 0
 
 
-# --------------------------------------------------------------------------------------------------- the pool
-def _trial(config_dict: dict[str, Any], directory: str, resume: bool, queue: Any = None) -> str:
-    """One (psi, trial): train, or resume, or skip if its checkpoint says it has finished."""
-    from safevar.deep.safe_ppo import CHECKPOINT_NAME, Config, load_checkpoint, train
-
-    config = config_from_dict(Config, config_dict)
-    path = Path(directory)
-    ckpt = path / CHECKPOINT_NAME
-    if resume and ckpt.is_file():
-        saved = load_checkpoint(ckpt)
-        if saved["finished"]:
-            if queue is not None:
-                queue.put(config.num_iterations * config.batch_size)
-            return directory
-        if queue is not None:
-            queue.put(int(saved["global_step"]))
-        train(config, run_dir=path, resume=True, progress=queue.put if queue is not None else False)
-    else:
-        train(config, run_dir=path, progress=queue.put if queue is not None else False)
-    return directory
+# ------------------------------------------------------------------------------- the algorithm, for the sweeps
+JOBS_DIR = ".jobs"  # the job state files of a train safe-ppo run (done markers; the trials' files stay as before)
+# Trials per job. One today: each job calls safe_ppo.train once per trial. Batching K trials of a point in one
+# call is this number and the loop in run_job.
+TRIALS_PER_JOB = 1
 
 
-def _run_jobs(jobs: list[tuple[Any, Path]], workers: int, resume: bool) -> None:
-    from tqdm.auto import tqdm
+def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[dict, dict]:
+    """The trials ``job.trials`` of one config: trial k trains with seed + k in ``workdir/trial-<k>``, from its
+    checkpoint when one is there (a retry after a crash), and is skipped when that checkpoint says it finished."""
+    from safevar.deep.safe_ppo import CHECKPOINT_NAME, load_checkpoint, train
 
-    total = sum(c.num_iterations * c.batch_size for c, _ in jobs)
-    if workers == 1 or len(jobs) == 1:
-        with tqdm(total=total, unit="step", desc="safe-ppo", disable=None) as bar:
-            for config, directory in jobs:
-                _trial(config_to_dict(config), str(directory), resume, _BarQueue(bar))
-        return
-    import multiprocessing as mp
-
-    context = mp.get_context("spawn")  # no forked torch or MuJoCo state; each trial sets its own threads
-    with context.Manager() as manager, tqdm(total=total, unit="step", desc="safe-ppo", disable=None) as bar:
-        queue = manager.Queue()
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context) as pool:
-            futures = [pool.submit(_trial, config_to_dict(c), str(d), resume, queue) for c, d in jobs]
-            pending = set(futures)
-            while pending:
-                done = {f for f in pending if f.done()}
-                for future in done:
-                    if future.exception() is not None:  # a failed trial stops the sweep with its own error
-                        pool.shutdown(wait=False, cancel_futures=True)
-                        raise future.exception()
-                pending -= done
-                _drain(queue, bar, timeout=0.5)
-            _drain(queue, bar, timeout=0.0)
-
-
-class _BarQueue:
-    def __init__(self, bar: Any) -> None:
-        self.bar = bar
-
-    def put(self, steps: int) -> None:
-        self.bar.update(steps)
+    resumed: dict[str, int] = {}
+    runs = []
+    for k in job.trials:
+        trial_config = dataclasses.replace(config, seed=config.seed + k)
+        path = workdir / f"trial-{k}"
+        ckpt = path / CHECKPOINT_NAME
+        if ckpt.is_file():
+            saved = load_checkpoint(ckpt)
+            if not saved["finished"]:
+                resumed[str(k)] = int(saved["global_step"])
+                train(trial_config, run_dir=path, resume=True, progress=bool(progress))
+        else:
+            train(trial_config, run_dir=path, progress=bool(progress))
+        runs.append(load_trial(path))
+    length = min(len(r["score"]) for r in runs)
+    arrays = {
+        "steps": runs[0]["steps"][:length],
+        "score": np.stack([r["score"][:length] for r in runs]),  # [trials, iterations]
+        "final_score": np.array([r["final_score"] for r in runs]),  # [trials]
+    }
+    return arrays, ({"resumed_from_step": resumed} if resumed else {})
 
 
-def _drain(queue: Any, bar: Any, timeout: float) -> None:
-    import queue as queue_module
+def _merge(point: Point) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Steps, scores [trials, iterations] and final scores [trials] of a point, over its jobs."""
+    length = min(a["score"].shape[1] for a in point.arrays)
+    steps = point.arrays[0]["steps"][:length]
+    scores = np.concatenate([a["score"][:, :length] for a in point.arrays])
+    finals = np.concatenate([a["final_score"] for a in point.arrays])
+    return steps, scores, finals
 
-    try:
-        bar.update(queue.get(timeout=timeout) if timeout else queue.get_nowait())
-        while True:
-            bar.update(queue.get_nowait())
-    except queue_module.Empty:
-        pass
+
+def write_outputs(out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool) -> dict:
+    """score.png and score_std.png; returns the summary (per point: mean and across-trial std of the final
+    score, the across-trial std averaged over training)."""
+    from safevar.analysis.risk import std_across_trials
+
+    per_psi = []
+    curves: dict[Any, tuple[np.ndarray, np.ndarray]] = {}
+    only_psi = all(set(p.values) <= {"psi"} for p in points)
+    for point in points:
+        steps, scores, finals = _merge(point)
+        trials, length = scores.shape
+        key = point.config.psi if only_psi else _label(point.values)
+        curves[key] = (steps, scores)
+        band = std_across_trials(scores) if trials > 1 else np.full(length, np.nan)
+        valid = np.isfinite(band)
+        entry = {
+            "psi": point.config.psi,
+            "trials": trials,
+            "steps": int(steps[-1]) if length else 0,
+            "final_score_mean": float(np.mean(finals)),
+            "final_score_std": std_across_trials(finals),
+            "averaged_across_trial_std": float(np.mean(band[valid])) if valid.any() else float("nan"),
+            "final_scores": finals.tolist(),
+        }
+        if not only_psi:
+            entry.update({k: v for k, v in point.values.items() if k != "psi"})
+        per_psi.append(entry)
+    summary = {
+        "score": "mean raw return of the last 100 training episodes; std: sample std (ddof=1) across trials",
+        "psi": per_psi,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    save_figure(score_figure(curves, env), out / "score.png", dpi=100)
+    labels = None if only_psi else [_label(p.values) for p in points]
+    save_figure(std_figure(per_psi, env, labels), out / "score_std.png", dpi=100)
+    return summary
+
+
+def _label(values: dict[str, Any]) -> str:
+    return ", ".join(f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}" for k, v in values.items())
+
+
+def report_data(point: Point) -> ReportData:
+    """The score per iteration; final: each trial's final score (mean return of its last 100 episodes)."""
+    steps, scores, finals = _merge(point)
+    return ReportData(curves=scores, final=finals, x=steps, x_label="environment steps",
+                      y_label="score (mean return of the last 100 episodes)", spread=finals[:, None])  # fmt: skip
+
+
+_CHECKED_ENVS: set[str] = set()
+
+
+def check(config: Any, env: str, env_kwargs: dict, options: dict) -> None:
+    from safevar.deep.safe_ppo import make_vector_env
+
+    if env_kwargs:
+        raise ValueError("safe-ppo takes no env_kwargs (the environment is a Gymnasium id)")
+    if options["trials"] < 1:
+        raise ValueError(f"trials must be >= 1, got {options['trials']}")
+    if config.env not in _CHECKED_ENVS:  # a bad env (or a discrete one) fails here
+        make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=1).close()
+        _CHECKED_ENVS.add(config.env)
+
+
+def _config_class() -> type:
+    from safevar.deep.safe_ppo import Config
+
+    return Config
+
+
+ALGORITHM = Algorithm(
+    name="safe-ppo",
+    config_class=_config_class,
+    run_job=run_job,
+    write_outputs=write_outputs,
+    report=report_data,
+    options={"trials": 1},
+    check=check,
+    trials_per_job=TRIALS_PER_JOB,
+)
 
 
 # -------------------------------------------------------------------------------------------------- summary
@@ -201,48 +258,14 @@ def load_trial(directory: Path) -> dict[str, np.ndarray]:
     }
 
 
-def summarise(out: Path, psis: list[float], trials: int) -> dict[str, Any]:
-    """Write summary.json, score.png and score_std.png for a finished sweep; return the summary."""
-    from safevar.analysis.risk import std_across_trials
-
-    per_psi = []
-    curves: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-    for psi in psis:
-        runs = [load_trial(trial_dir(out, psi, k)) for k in range(trials)]
-        length = min(len(r["score"]) for r in runs)
-        steps = runs[0]["steps"][:length]
-        scores = np.stack([r["score"][:length] for r in runs])  # (trials, iterations)
-        curves[psi] = (steps, scores)
-        finals = np.array([r["final_score"] for r in runs])
-        band = std_across_trials(scores) if trials > 1 else np.full(length, np.nan)
-        valid = np.isfinite(band)
-        per_psi.append(
-            {
-                "psi": psi,
-                "trials": trials,
-                "steps": int(steps[-1]) if length else 0,
-                "final_score_mean": float(np.mean(finals)),
-                "final_score_std": std_across_trials(finals),
-                "averaged_across_trial_std": float(np.mean(band[valid])) if valid.any() else float("nan"),
-                "final_scores": finals.tolist(),
-            }
-        )
-    summary = {
-        "score": "mean raw return of the last 100 training episodes; std: sample std (ddof=1) across trials",
-        "psi": per_psi,
-    }
-    write_json(out / SUMMARY_FILE, summary)
-    env_id = read_json(out / SWEEP_FILE)["config"]["env"] if (out / SWEEP_FILE).is_file() else ""
-    save_figure(score_figure(curves, env_id), out / "score.png", dpi=100)
-    save_figure(std_figure(per_psi, env_id), out / "score_std.png", dpi=100)
-    return summary
-
-
 SAFE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 
-def _colour(psi: float, psis: list[float]) -> str:
-    """Black for the baseline psi = 0, as in the paper's Fig. 3; red first for the safe runs."""
+def _colour(psi: Any, psis: list[Any]) -> str:
+    """Black for the baseline psi = 0, as in the paper's Fig. 3; red first for the safe runs (labels of other
+    grids take the colours in order)."""
+    if isinstance(psi, str):
+        return SAFE_COLOURS[psis.index(psi) % len(SAFE_COLOURS)]
     safe = [p for p in psis if p != 0]
     return "black" if psi == 0 else SAFE_COLOURS[safe.index(psi) % len(SAFE_COLOURS)]
 
@@ -258,7 +281,8 @@ def score_axes(curves: dict[float, tuple[np.ndarray, np.ndarray]], env_id: str =
     for psi, (steps, scores) in curves.items():
         colour = _colour(psi, list(curves))
         mean = scores.mean(axis=0)  # NaN until every trial has finished an episode
-        ax.plot(steps, mean, color=colour, label=f"psi = {psi:g} ({scores.shape[0]} trials)")
+        name = psi if isinstance(psi, str) else f"psi = {psi:g}"
+        ax.plot(steps, mean, color=colour, label=f"{name} ({scores.shape[0]} trials)")
         if scores.shape[0] > 1:
             std = std_across_trials(scores)
             ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2, linewidth=0)
@@ -274,15 +298,20 @@ def score_figure(curves: dict[float, tuple[np.ndarray, np.ndarray]], env_id: str
     return score_axes(curves, env_id).figure
 
 
-def std_axes(per_psi: list[dict[str, Any]], env_id: str = "", ax: Any = None) -> Any:
-    """Bar chart of the across-trial std of the score, averaged over training, per psi."""
+def std_axes(
+    per_psi: list[dict[str, Any]], env_id: str = "", ax: Any = None, labels: list[str] | None = None
+) -> Any:
+    """Bar chart of the across-trial std of the score, averaged over training, per psi (or per ``labels``)."""
     import matplotlib.pyplot as plt
 
     if ax is None:
-        _, ax = plt.subplots(figsize=(4.5, 3.5))
-    labels = [f"psi = {row['psi']:g}" for row in per_psi]
+        _, ax = plt.subplots(figsize=(4.5, 3.5) if labels is None else (1.6 * len(labels) + 2, 3.5))
     values = [row["averaged_across_trial_std"] for row in per_psi]
-    colours = [_colour(row["psi"], [r["psi"] for r in per_psi]) for row in per_psi]
+    if labels is None:
+        colours = [_colour(row["psi"], [r["psi"] for r in per_psi]) for row in per_psi]
+        labels = [f"psi = {row['psi']:g}" for row in per_psi]
+    else:
+        colours = [_colour(label, labels) for label in labels]
     bars = ax.bar(labels, values, color=colours, label="averaged across-trial std")
     ax.bar_label(bars, fmt="%.0f")
     ax.set_title(f"Averaged std of the score across trials{' (' + env_id + ')' if env_id else ''}")
@@ -295,8 +324,8 @@ def std_axes(per_psi: list[dict[str, Any]], env_id: str = "", ax: Any = None) ->
     return ax
 
 
-def std_figure(per_psi: list[dict[str, Any]], env_id: str = "") -> Any:
-    return std_axes(per_psi, env_id).figure
+def std_figure(per_psi: list[dict[str, Any]], env_id: str = "", labels: list[str] | None = None) -> Any:
+    return std_axes(per_psi, env_id, labels=labels).figure
 
 
 def _print_summary(summary: dict[str, Any]) -> None:
