@@ -75,7 +75,9 @@ class ReportData:
     x: np.ndarray  # [T]: the curve's x axis
     x_label: str
     y_label: str
-    spread: np.ndarray  # [trials, K]: the values whose across-trial std is the variance statistic (paper's bands)
+    spread: (
+        np.ndarray
+    )  # [trials, K]: the values whose across-trial std is the variance statistic (paper's bands)
     rollouts: np.ndarray | None = None  # [trials, episodes]: returns of each final policy's test rollouts
 
 

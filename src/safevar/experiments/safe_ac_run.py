@@ -154,7 +154,9 @@ def point_labels(points: list[Point]) -> list[tuple[str, str]] | None:
              slug(p.values)) for p in points]  # fmt: skip
 
 
-def write_outputs(out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool) -> dict:
+def write_outputs(
+    out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
+) -> dict:
     """config.json, returns.npz and the figures of finished points; returns the summary (``summary.json``)."""
     env = env or safe_ac.DEFAULT_ENV
     model = model_for(env, env_kwargs)

@@ -166,7 +166,9 @@ def load_point(point: Point, model: TabularModel) -> tuple[safe_oc.Result, safe_
     return result, unpack(safe_oc.Rollouts, arrays, "rollouts.")
 
 
-def write_outputs(out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool) -> dict:
+def write_outputs(
+    out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
+) -> dict:
     """config.json, returns.npz and the figures of finished points; returns the summary (``summary.json``)."""
     env = env or safe_oc.DEFAULT_ENV
     model = model_for(env, env_kwargs)

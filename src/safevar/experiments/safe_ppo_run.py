@@ -109,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 # ------------------------------------------------------------------------------- the algorithm, for the sweeps
-JOBS_DIR = ".jobs"  # the job state files of a train safe-ppo run (done markers; the trials' files stay as before)
+JOBS_DIR = (
+    ".jobs"  # the job state files of a train safe-ppo run (done markers; the trials' files stay as before)
+)
 # Trials per job. One today: each job calls safe_ppo.train once per trial. Batching K trials of a point in one
 # call is this number and the loop in run_job.
 TRIALS_PER_JOB = 1
@@ -152,7 +154,9 @@ def _merge(point: Point) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return steps, scores, finals
 
 
-def write_outputs(out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool) -> dict:
+def write_outputs(
+    out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
+) -> dict:
     """score.png and score_std.png; returns the summary (per point: mean and across-trial std of the final
     score, the across-trial std averaged over training)."""
     from safevar.analysis.risk import std_across_trials

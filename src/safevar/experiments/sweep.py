@@ -83,7 +83,9 @@ class _Lines:
     def __init__(self, text: str, path: str) -> None:
         self.lines = text.splitlines()
         self.path = path
-        self.headers = [i for i, line in enumerate(self.lines) if re.match(r"^\s*\[\[\s*experiment\s*\]\]", line)]
+        self.headers = [
+            i for i, line in enumerate(self.lines) if re.match(r"^\s*\[\[\s*experiment\s*\]\]", line)
+        ]
 
     def find(self, experiment: int | None, key: str | None = None, section: str | None = None) -> int:
         if experiment is None or experiment >= len(self.headers):
@@ -206,7 +208,9 @@ def _experiment(table: dict[str, Any], index: int, lines: _Lines) -> Experiment:
     for key in table:
         if key not in EXPERIMENT_KEYS and key not in algorithm.options:
             known = sorted(EXPERIMENT_KEYS | set(algorithm.options))
-            raise lines.error(f"unknown key {key!r} for {algorithm_name} (known: {', '.join(known)})", index, key)
+            raise lines.error(
+                f"unknown key {key!r} for {algorithm_name} (known: {', '.join(known)})", index, key
+            )
     name = table.get("name", algorithm_name if index == 0 else f"{algorithm_name}-{index}")
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise lines.error(f"experiment name must be letters, digits, '_', '.', '-': {name!r}", index, "name")
@@ -216,7 +220,9 @@ def _experiment(table: dict[str, Any], index: int, lines: _Lines) -> Experiment:
             value = table[key]
             default = algorithm.options[key]
             if type(value) is not type(default):
-                raise lines.error(f"{key} must be {type(default).__name__}, got {json.dumps(value)}", index, key)
+                raise lines.error(
+                    f"{key} must be {type(default).__name__}, got {json.dumps(value)}", index, key
+                )
             options[key] = value
     cls = algorithm.config_class()
     hints = typing.get_type_hints(cls)
@@ -253,7 +259,9 @@ def _experiment(table: dict[str, Any], index: int, lines: _Lines) -> Experiment:
         raise lines.error("env must be a non-empty string and env_kwargs a table", index, "env")
     if "env" in fields:  # the environment is a config field (Safe PPO): the experiment's env sets it
         if "env" in fixed or "env" in grid:
-            raise lines.error("give the environment as the experiment's env, not as a config field", index, "env")
+            raise lines.error(
+                "give the environment as the experiment's env, not as a config field", index, "env"
+            )
         fixed["env"] = coerce(hints["env"], env)
     points: list[tuple[dict[str, Any], dict[str, Any]]] = []
     for combination in itertools.product(*grid.values()):
@@ -432,7 +440,9 @@ def write_experiment(
     """Write one experiment's run directory from its finished jobs; return its summary."""
     algorithm: Algorithm = get(experiment.algorithm)
     points = collect(experiment, jobs)
-    summary = algorithm.write_outputs(out, experiment.env, experiment.env_kwargs, experiment.options, points, timing)
+    summary = algorithm.write_outputs(
+        out, experiment.env, experiment.env_kwargs, experiment.options, points, timing
+    )
     if not timing:
         summary = strip_timing(summary, TIMING_FIELDS)
     write_json(out / SUMMARY_FILE, summary)
@@ -467,10 +477,14 @@ def run_sweep(
         if not (out / PLAN_FILE).is_file():
             raise FileNotFoundError(f"nothing to resume: no {PLAN_FILE} in {out}")
         if _comparable(read_json(out / PLAN_FILE)) != _comparable(record):
-            raise ValueError(f"{out} holds a different sweep's plan; resume it with the sweep file it was run with")
+            raise ValueError(
+                f"{out} holds a different sweep's plan; resume it with the sweep file it was run with"
+            )
     else:
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise ValueError(f"--out {out} already holds results; pass --resume to continue it, or choose another")
+            raise ValueError(
+                f"--out {out} already holds results; pass --resume to continue it, or choose another"
+            )
         write_json(out / PLAN_FILE, record)
         (out / "sweep.toml").write_text(sweep.source, encoding="utf-8")
     statuses = execute_jobs(
@@ -524,9 +538,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=backends.BACKENDS, default="local",
                         help="local: a process pool on this machine (default); ray: Ray tasks")  # fmt: skip
     parser.add_argument("--address", help="ray: address of an existing cluster (default: a local instance)")
-    parser.add_argument("--workers", type=int, help="jobs at once (default: one per core / the cluster's CPUs)")
-    parser.add_argument("--resume", action="store_true", help="continue the sweep in --out; finished jobs stay")
-    parser.add_argument("--retries", type=int, default=2, help="retries of a job whose worker died (default 2)")
+    parser.add_argument(
+        "--workers", type=int, help="jobs at once (default: one per core / the cluster's CPUs)"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the sweep in --out; finished jobs stay"
+    )
+    parser.add_argument(
+        "--retries", type=int, default=2, help="retries of a job whose worker died (default 2)"
+    )
     parser.add_argument("--check", action="store_true", help="check the file and list the jobs; run nothing")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -553,4 +573,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"{entry['name']}: {entry['algorithm']} -> {out / entry['name']}")
     print(f"summary: {out / SUMMARY_FILE}")
     return 0
-

@@ -1,0 +1,282 @@
+"""Statistics of ``(trials, ...)`` arrays that people can trust: interval estimates, tests of spread.
+
+Pure functions, arrays in, numbers out. Where ``rliable`` has the function (IQM, mean, their stratified bootstrap
+intervals, probability of improvement, performance profiles) it is used; the project's own needs are here too: the
+across-trial std with a bootstrap interval, the ratio of two stds with its interval, a Brown-Forsythe test that one
+spread is smaller than another, and the within-policy std and CVaR of rollout returns.
+
+Conventions:
+
+- A std across trials is the sample std, ``ddof=1`` (:data:`DDOF`), everywhere in this module and in
+  ``safevar report``. (The ``across_trial_std*`` fields of the tabular ``summary.json`` keep the paper's
+  population std, ``ddof=0``, so that the reproduced numbers stay what they were; with 50 trials the two differ
+  by a factor sqrt(50/49), 1%.)
+- A statistic of ``x[trials, K]`` that is a std is the std across trials of each column, averaged over the
+  columns: for ``K`` episodes this is the paper's band width, for ``K = 1`` the plain std.
+- Intervals are percentile bootstrap intervals over trials (95% by default), from a seeded generator: the same
+  input and seed give the same interval.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import warnings
+from collections.abc import Callable, Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from safevar.analysis.risk import cvar
+
+DDOF = 1
+REPS = 2000
+CONFIDENCE = 0.95
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """A point estimate with its interval ``[low, high]``."""
+
+    value: float
+    low: float
+    high: float
+
+    def text(self, digits: int = 2) -> str:
+        return f"{self.value:.{digits}f} [{self.low:.{digits}f}, {self.high:.{digits}f}]"
+
+
+def _trials(x: ArrayLike) -> NDArray[np.float64]:
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2:
+        raise ValueError(f"expected (trials,) or (trials, K), got shape {x.shape}")
+    if x.shape[0] < 2:
+        raise ValueError(f"needs at least 2 trials, got {x.shape[0]}")
+    return x
+
+
+def spread(x: ArrayLike) -> float:
+    """Std across trials (``ddof=1``) of each column of ``x[trials]`` or ``x[trials, K]``, averaged over the
+    columns: the paper's band width for ``K`` episodes, the plain sample std for one column."""
+    return float(_spread_stat(_trials(x)[None])[0])
+
+
+def _resample(x: NDArray[np.float64], reps: int, rng: np.random.Generator) -> NDArray[np.float64]:
+    """``reps`` bootstrap resamples of the trials axis: ``[reps, trials, K]``."""
+    idx = rng.integers(0, x.shape[0], size=(reps, x.shape[0]))
+    return x[idx]
+
+
+def _interval(samples: NDArray[np.float64], confidence: float) -> tuple[float, float]:
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(samples, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def bootstrap(
+    x: ArrayLike,
+    statistic: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    *,
+    reps: int = REPS,
+    confidence: float = CONFIDENCE,
+    seed: int = 0,
+) -> Estimate:
+    """Percentile bootstrap over trials of ``statistic``, a function of ``[..., trials, K]`` over its trials axis
+    (axis -2) that returns one value per leading index."""
+    x = _trials(x)
+    point = float(statistic(x[None])[0])
+    samples = statistic(_resample(x, reps, np.random.default_rng(seed)))
+    return Estimate(point, *_interval(samples, confidence))
+
+
+def _spread_stat(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.std(x, axis=-2, ddof=DDOF).mean(axis=-1)
+
+
+def std_interval(
+    x: ArrayLike, *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
+) -> Estimate:
+    """The across-trial std of ``x[trials]`` or ``x[trials, K]`` (:func:`spread`) with a bootstrap interval."""
+    return bootstrap(x, _spread_stat, reps=reps, confidence=confidence, seed=seed)
+
+
+def std_ratio(
+    x: ArrayLike, y: ArrayLike, *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
+) -> Estimate:
+    """``spread(y) / spread(x)`` with a bootstrap interval (the two groups resampled independently): below 1 when
+    ``y`` spreads less than ``x``."""
+    x, y = _trials(x), _trials(y)
+    rng = np.random.default_rng(seed)
+    point = spread(y) / spread(x)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a resample of identical trials has std 0
+        samples = _spread_stat(_resample(y, reps, rng)) / _spread_stat(_resample(x, reps, rng))
+    samples = samples[np.isfinite(samples)]
+    return Estimate(float(point), *_interval(samples, confidence))
+
+
+@dataclasses.dataclass(frozen=True)
+class SpreadTest:
+    """Brown-Forsythe test of equal spread, and its one-sided form 'y spreads less than x'."""
+
+    statistic: float  # the Brown-Forsythe F (Levene's test with medians) on the per-trial deviations
+    p_two_sided: float  # H1: the spreads differ
+    p_less: float  # H1: y spreads less than x
+
+
+def deviations(x: ArrayLike) -> NDArray[np.float64]:
+    """Per trial: the absolute deviation from the median across trials, averaged over the columns of
+    ``x[trials, K]``; for ``K = 1`` these are Brown-Forsythe's ``z_i = |x_i - median(x)|``."""
+    x = _trials(x)
+    return np.abs(x - np.median(x, axis=0)).mean(axis=1)
+
+
+def brown_forsythe(x: ArrayLike, y: ArrayLike) -> SpreadTest:
+    """Brown-Forsythe test on two groups of trials: a two-sample t test on :func:`deviations` (for two groups the
+    Brown-Forsythe F is this t squared), two-sided and one-sided (``y`` has the smaller deviations).
+
+    Trials are independent, so each trial gives one deviation even when ``x`` is ``[trials, episodes]``.
+    """
+    from scipy import stats as sps
+
+    zx, zy = deviations(x), deviations(y)
+    nx, ny = zx.size, zy.size
+    pooled = (((zx - zx.mean()) ** 2).sum() + ((zy - zy.mean()) ** 2).sum()) / (nx + ny - 2)
+    if not pooled > 0:  # e.g. two trials per group: their deviations from the median are equal
+        return SpreadTest(float("nan"), float("nan"), float("nan"))
+    t = (zx.mean() - zy.mean()) / math.sqrt(pooled * (1 / nx + 1 / ny))
+    df = nx + ny - 2
+    return SpreadTest(float(t * t), float(2 * sps.t.sf(abs(t), df)), float(sps.t.sf(t, df)))
+
+
+# ---------------------------------------------------------------------------------------------------- rliable
+def _scores(x: ArrayLike) -> NDArray[np.float64]:
+    """rliable's layout: ``(runs, tasks)``; one task here."""
+    x = np.asarray(x, dtype=float)
+    return x.reshape(-1, 1) if x.ndim == 1 else x
+
+
+def _rliable():
+    try:
+        from rliable import library, metrics
+    except ModuleNotFoundError as exc:
+        raise ModuleNotFoundError("rliable is needed: pip install 'safevar[stats]'", name="rliable") from exc
+    return library, metrics
+
+
+@contextlib.contextmanager
+def _seeded_rliable():
+    """rliable hands arch a seeded RandomState (what makes its intervals reproducible); arch 7 warns that this
+    argument is deprecated. The warning is about arch's API, not about the numbers."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+        yield
+
+
+def interval_estimates(
+    scores: Mapping[str, ArrayLike], *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
+) -> dict[str, dict[str, Estimate]]:
+    """IQM and mean of each group's per-trial scores with stratified bootstrap intervals (rliable)."""
+    library, metrics = _rliable()
+    data = {k: _scores(v) for k, v in scores.items()}
+    out: dict[str, dict[str, Estimate]] = {k: {} for k in data}
+    for name, func in (("iqm", metrics.aggregate_iqm), ("mean", metrics.aggregate_mean)):
+        with _seeded_rliable():
+            points, intervals = library.get_interval_estimates(
+                data, lambda s, f=func: np.array([f(s)]), reps=reps, confidence_interval_size=confidence,
+                random_state=np.random.RandomState(seed),
+            )  # fmt: skip
+        for key in data:
+            out[key][name] = Estimate(
+                float(points[key][0]), float(intervals[key][0, 0]), float(intervals[key][1, 0])
+            )
+    return out
+
+
+def probability_of_improvement(
+    x: ArrayLike, y: ArrayLike, *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
+) -> Estimate:
+    """P(a trial of ``y`` scores above a trial of ``x``) (ties count half), with its bootstrap interval."""
+    library, metrics = _rliable()
+    data = {"pair": [_scores(y), _scores(x)]}
+    with _seeded_rliable():
+        points, intervals = library.get_interval_estimates(
+            data, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=reps,
+            confidence_interval_size=confidence, random_state=np.random.RandomState(seed),
+        )  # fmt: skip
+    return Estimate(float(points["pair"][0]), float(intervals["pair"][0, 0]), float(intervals["pair"][1, 0]))
+
+
+def performance_profiles(
+    scores: Mapping[str, ArrayLike],
+    taus: ArrayLike,
+    *,
+    reps: int = REPS,
+    confidence: float = CONFIDENCE,
+    seed: int = 0,
+) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]]:
+    """Per group: the fraction of trials scoring above each ``tau`` and its bootstrap band ``(profile, low,
+    high)``. (rliable's ``create_performance_profile`` computes the same profile but cannot be seeded, so its
+    bands would change from run to run; this one is seeded.)"""
+    taus = np.asarray(taus, dtype=float)
+    out = {}
+    for key, values in scores.items():
+        x = _scores(values)[:, 0]
+        idx = np.random.default_rng(seed).integers(0, x.size, size=(reps, x.size))
+        samples = (x[idx][:, :, None] > taus).mean(axis=1)  # [reps, taus]
+        tail = 100 * (1 - confidence) / 2
+        low, high = np.percentile(samples, [tail, 100 - tail], axis=0)
+        out[key] = ((x[:, None] > taus).mean(axis=0), low, high)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------- rollouts
+@dataclasses.dataclass(frozen=True)
+class WithinPolicy:
+    """Risk of each final policy from its own rollouts, averaged over trials."""
+
+    std: Estimate  # mean over trials of the std (ddof=1) of a trial's rollout returns
+    cvar: Estimate  # mean over trials of the CVaR(alpha) of a trial's rollout returns
+    alpha: float
+
+
+def within_policy(
+    returns: ArrayLike, alpha: float = 0.1, *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
+) -> WithinPolicy:
+    """Within-policy return std and CVaR of ``returns[trials, episodes]`` (test rollouts of each final policy),
+    each a mean over trials with a bootstrap interval over trials."""
+    returns = np.asarray(returns, dtype=float)
+    if returns.ndim != 2 or returns.shape[1] < 2:
+        raise ValueError(f"returns must be [trials, episodes >= 2], got {returns.shape}")
+    per_std = returns.std(axis=1, ddof=DDOF)
+    per_cvar = np.array([cvar(r, alpha) for r in returns])
+
+    def mean(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return x.mean(axis=(-2, -1))
+
+    return WithinPolicy(
+        bootstrap(per_std, mean, reps=reps, confidence=confidence, seed=seed),
+        bootstrap(per_cvar, mean, reps=reps, confidence=confidence, seed=seed),
+        alpha,
+    )
+
+
+def mean_band(
+    curves: ArrayLike, *, reps: int = 500, confidence: float = CONFIDENCE, seed: int = 0
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Per column of ``curves[trials, T]``: the mean across trials and its bootstrap interval (a learning curve's
+    band). NaN columns (no episode ended yet) stay NaN."""
+    x = np.asarray(curves, dtype=float)
+    idx = np.random.default_rng(seed).integers(0, x.shape[0], size=(reps, x.shape[0]))
+    samples = x[idx].mean(axis=1)  # [reps, T]
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(samples, [tail, 100 - tail], axis=0)
+    return x.mean(axis=0), low, high
+
+
+def describe_p(p: float) -> str:
+    if not math.isfinite(p):
+        return "p = n/a"
+    return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
