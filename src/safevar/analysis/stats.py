@@ -1,7 +1,7 @@
 """Statistics of ``(trials, ...)`` arrays that people can trust: interval estimates, tests of spread.
 
 Pure functions, arrays in, numbers out. Where ``rliable`` has the function (IQM, mean, their stratified bootstrap
-intervals, probability of improvement, performance profiles) it is used; the project's own needs are here too: the
+intervals, probability of improvement) it is used; the project's own needs are here too: the
 across-trial std with a bootstrap interval, the ratio of two stds with its interval, a Brown-Forsythe test that one
 spread is smaller than another, and the within-policy std and CVaR of rollout returns.
 
@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-import warnings
 from collections.abc import Callable, Mapping
 
 import numpy as np
@@ -167,12 +166,16 @@ def _rliable():
 
 
 @contextlib.contextmanager
-def _seeded_rliable():
-    """rliable hands arch a seeded RandomState (what makes its intervals reproducible); arch 7 warns that this
-    argument is deprecated. The warning is about arch's API, not about the numbers."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+def _seeded_rliable(seed: int):
+    """rliable 1.2 draws its resamples from numpy's global generator (the ``random_state`` it passes on to arch is
+    not used for them), so its intervals are made reproducible by seeding that generator here and restoring its
+    state afterwards."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
         yield
+    finally:
+        np.random.set_state(state)
 
 
 def interval_estimates(
@@ -183,11 +186,10 @@ def interval_estimates(
     data = {k: _scores(v) for k, v in scores.items()}
     out: dict[str, dict[str, Estimate]] = {k: {} for k in data}
     for name, func in (("iqm", metrics.aggregate_iqm), ("mean", metrics.aggregate_mean)):
-        with _seeded_rliable():
+        with _seeded_rliable(seed):
             points, intervals = library.get_interval_estimates(
-                data, lambda s, f=func: np.array([f(s)]), reps=reps, confidence_interval_size=confidence,
-                random_state=np.random.RandomState(seed),
-            )  # fmt: skip
+                data, lambda s, f=func: np.array([f(s)]), reps=reps, confidence_interval_size=confidence
+            )
         for key in data:
             out[key][name] = Estimate(
                 float(points[key][0]), float(intervals[key][0, 0]), float(intervals[key][1, 0])
@@ -201,10 +203,10 @@ def probability_of_improvement(
     """P(a trial of ``y`` scores above a trial of ``x``) (ties count half), with its bootstrap interval."""
     library, metrics = _rliable()
     data = {"pair": [_scores(y), _scores(x)]}
-    with _seeded_rliable():
+    with _seeded_rliable(seed):
         points, intervals = library.get_interval_estimates(
             data, lambda a, b: np.array([metrics.probability_of_improvement(a, b)]), reps=reps,
-            confidence_interval_size=confidence, random_state=np.random.RandomState(seed),
+            confidence_interval_size=confidence,
         )  # fmt: skip
     return Estimate(float(points["pair"][0]), float(intervals["pair"][0, 0]), float(intervals["pair"][1, 0]))
 
@@ -218,8 +220,8 @@ def performance_profiles(
     seed: int = 0,
 ) -> dict[str, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]]:
     """Per group: the fraction of trials scoring above each ``tau`` and its bootstrap band ``(profile, low,
-    high)``. (rliable's ``create_performance_profile`` computes the same profile but cannot be seeded, so its
-    bands would change from run to run; this one is seeded.)"""
+    high)``. (rliable's ``create_performance_profile`` computes the same profile; this one resamples with its own
+    seeded generator, like :func:`std_interval`.)"""
     taus = np.asarray(taus, dtype=float)
     out = {}
     for key, values in scores.items():

@@ -1,0 +1,86 @@
+"""safevar.analysis.stats against exact values and the reference implementations."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from safevar.analysis import stats
+from safevar.analysis.metrics import across_trial_std
+from safevar.analysis.risk import cvar
+
+RNG = np.random.default_rng(3)
+A = RNG.normal(0.0, 2.0, size=40)
+B = RNG.normal(0.5, 1.0, size=35)
+
+
+def test_brown_forsythe_is_levenes_test_with_medians():
+    test = stats.brown_forsythe(A, B)
+    ref = sps.levene(A, B, center="median")
+    assert test.statistic == pytest.approx(ref.statistic, rel=1e-12)
+    assert test.p_two_sided == pytest.approx(ref.pvalue, rel=1e-10)
+    assert test.p_less == pytest.approx(ref.pvalue / 2, rel=1e-10)  # B spreads less: the one-sided half
+    assert stats.brown_forsythe(B, A).p_less == pytest.approx(1 - ref.pvalue / 2, rel=1e-10)
+
+
+def test_brown_forsythe_on_curves_uses_one_deviation_per_trial():
+    x = np.array([[0.0, 2.0], [2.0, 4.0], [4.0, 0.0]])  # medians per column 2, 2
+    np.testing.assert_allclose(stats.deviations(x), [1.0, 1.0, 2.0])
+
+
+def test_std_interval_is_the_sample_std_and_seeded():
+    est = stats.std_interval(A, reps=500)
+    assert est.value == pytest.approx(np.std(A, ddof=1))
+    assert est.low < est.value < est.high
+    assert stats.std_interval(A, reps=500) == est
+    assert stats.std_interval(A, reps=500, seed=1) != est
+
+
+def test_spread_of_curves_is_the_mean_of_the_column_stds_and_relates_to_the_papers_band():
+    curves = RNG.normal(size=(8, 30))
+    assert stats.spread(curves) == pytest.approx(np.std(curves, axis=0, ddof=1).mean())
+    # the summary's population std (ddof 0) is the same statistic times sqrt((n - 1) / n)
+    assert across_trial_std(curves) == pytest.approx(stats.spread(curves) * math.sqrt(7 / 8))
+
+
+def test_std_ratio_point_and_interval():
+    est = stats.std_ratio(A, B, reps=500)
+    assert est.value == pytest.approx(np.std(B, ddof=1) / np.std(A, ddof=1))
+    assert est.low < est.value < est.high < 1
+
+
+def test_rliable_interval_estimates():
+    est = stats.interval_estimates({"a": A, "b": B}, reps=300)
+    assert est["a"]["mean"].value == pytest.approx(A.mean())
+    assert est["b"]["iqm"].value == pytest.approx(sps.trim_mean(B, 0.25))
+    assert est["a"]["mean"].low < A.mean() < est["a"]["mean"].high
+    assert stats.interval_estimates({"a": A, "b": B}, reps=300) == est  # seeded
+
+
+def test_probability_of_improvement_hand_worked():
+    assert stats.probability_of_improvement([0.0, 1.0], [2.0, 3.0], reps=200).value == 1.0
+    assert stats.probability_of_improvement([2.0, 3.0], [0.0, 1.0], reps=200).value == 0.0
+    # y = [1, 2] against x = [1, 0]: pairs (1>1 tie .5, 1>0 1, 2>1 1, 2>0 1) -> 3.5 / 4
+    assert stats.probability_of_improvement([1.0, 0.0], [1.0, 2.0], reps=200).value == pytest.approx(0.875)
+
+
+def test_performance_profile_is_the_fraction_above_tau():
+    profiles = stats.performance_profiles({"x": [1.0, 2.0, 3.0, 4.0]}, [0.0, 2.0, 4.0], reps=200)
+    profile, low, high = profiles["x"]
+    np.testing.assert_allclose(profile, [1.0, 0.5, 0.0])
+    assert np.all(low <= profile) and np.all(profile <= high)
+
+
+def test_within_policy_std_and_cvar():
+    returns = RNG.normal(size=(6, 50))
+    risk = stats.within_policy(returns, 0.1, reps=300)
+    assert risk.std.value == pytest.approx(returns.std(axis=1, ddof=1).mean())
+    assert risk.cvar.value == pytest.approx(np.mean([cvar(r, 0.1) for r in returns]))
+    with pytest.raises(ValueError):
+        stats.within_policy(returns[:, :1])
+
+
+def test_one_trial_is_an_error_not_a_number():
+    with pytest.raises(ValueError, match="at least 2 trials"):
+        stats.std_interval([1.0])
