@@ -86,16 +86,21 @@ def test_a_bad_sweep_file_is_one_line_naming_the_line(tmp_path, capsys, old, new
 
 
 def test_toml_syntax_errors_and_unknown_envs(tmp_path, capsys):
-    err = one_line_error(capsys, ["sweep", str(write(tmp_path, "name = \"x\"\nfoo = = 1\n")), "--out", str(tmp_path / "o")])
+    err = one_line_error(
+        capsys, ["sweep", str(write(tmp_path, 'name = "x"\nfoo = = 1\n')), "--out", str(tmp_path / "o")]
+    )
     assert "not valid TOML" in err and "line 2" in err
     bad_env = TABULAR.replace('algorithm = "safe-ac"', 'algorithm = "safe-ac"\nenv = "NoSuchEnv-v0"')
     assert "NoSuchEnv" in one_line_error(capsys, ["sweep", str(write(tmp_path, bad_env)), "--check"])
 
 
 def test_shipped_sweeps_parse_and_reproduce_is_the_papers_setting():
-    assert {"example-safe-ac.toml", "example-safe-ppo.toml", "reproduce-fig1.toml", "reproduce-oc.toml"} <= set(
-        sweep.shipped_names()
-    )
+    assert {
+        "example-safe-ac.toml",
+        "example-safe-ppo.toml",
+        "reproduce-fig1.toml",
+        "reproduce-oc.toml",
+    } <= set(sweep.shipped_names())
     for name in sweep.shipped_names():
         if "ppo" not in name:
             sweep.parse(sweep.shipped_sweep(name), name)
@@ -141,7 +146,9 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
 def sweep_process(path: Path, out: Path, *extra: str, **kwargs) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
     argv = [sys.executable, "-m", "safevar.cli", "sweep", str(path), "--out", str(out), "--quiet", *extra]
-    return subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen(
+        argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs
+    )
 
 
 def wait_for(condition, timeout: float = 120.0) -> None:
@@ -189,7 +196,9 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, ca
     out = tmp_path / "out"
     process = sweep_process(path, out, "--workers", "1", start_new_session=True)
     states = out / "jobs" / "ppo"
-    wait_for(lambda: len(list(states.rglob("done.json"))) >= 1 and len(list(states.rglob("running.json"))) >= 1)
+    wait_for(
+        lambda: len(list(states.rglob("done.json"))) >= 1 and len(list(states.rglob("running.json"))) >= 1
+    )
     os.killpg(process.pid, signal.SIGKILL)  # the driver and its worker, at once
     process.communicate(timeout=30)
     finished = {p: p.read_bytes() for p in states.rglob("done.json")}
@@ -208,7 +217,9 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, ca
 
 # ----------------------------------------------------------------------------------------- missing extras
 def run_without(module: str, argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    code = f"import sys; sys.modules[{module!r}] = None; from safevar.cli import main; sys.exit(main({argv!r}))"
+    code = (
+        f"import sys; sys.modules[{module!r}] = None; from safevar.cli import main; sys.exit(main({argv!r}))"
+    )
     env = {**os.environ, "PYTHONPATH": SRC}
     return subprocess.run([sys.executable, "-c", code], env=env, cwd=cwd, capture_output=True, text=True)
 

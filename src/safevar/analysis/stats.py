@@ -170,12 +170,12 @@ def _seeded_rliable(seed: int):
     """rliable 1.2 draws its resamples from numpy's global generator (the ``random_state`` it passes on to arch is
     not used for them), so its intervals are made reproducible by seeding that generator here and restoring its
     state afterwards."""
-    state = np.random.get_state()
-    np.random.seed(seed)
+    state = np.random.get_state()  # noqa: NPY002 - rliable samples from the global generator
+    np.random.seed(seed)  # noqa: NPY002
     try:
         yield
     finally:
-        np.random.set_state(state)
+        np.random.set_state(state)  # noqa: NPY002
 
 
 def interval_estimates(
