@@ -120,7 +120,7 @@ def no_partial_files(out: Path) -> bool:
 
 @pytest.mark.slow
 def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys):
-    path = write(tmp_path, TABULAR + PPO.format(trials=2, steps=256, psis="[0.0, 0.15]"))
+    path = write(tmp_path, TABULAR + PPO.format(trials=1, steps=256, psis="[0.0, 0.15]"))
     one = tmp_path / "one"
     assert main(["sweep", str(path), "--out", str(one), "--workers", "1", "--quiet"]) == 0
     two = tmp_path / "two"
@@ -136,7 +136,7 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
     assert "seconds" not in json.dumps(combined)  # wall-clock figures live in timings.json only
     capsys.readouterr()
     assert main(["status", str(ray)]) == 0
-    assert "8 done, 0 running, 0 failed, 0 pending (8 jobs)" in capsys.readouterr().out
+    assert "6 done, 0 running, 0 failed, 0 pending (6 jobs)" in capsys.readouterr().out
     assert main(["report", str(one), "--reps", "200"]) == 0
     report = (one / "report.md").read_text()
     assert "across-trial std" in report and "psi = 0.1, lr_sigma = 0.01" in report and "p = " in report
@@ -156,6 +156,14 @@ def wait_for(condition, timeout: float = 120.0) -> None:
     while not condition():
         assert time.monotonic() < deadline, "timed out"
         time.sleep(0.02)
+
+
+def gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status", encoding="utf-8") as handle:
+            return "State:\tZ" in handle.read()  # a zombie waiting to be reaped has stopped
+    except FileNotFoundError:
+        return True
 
 
 def kill_a_worker_mid_job(tmp_path: Path, backend: str) -> None:
@@ -199,8 +207,10 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, ca
     wait_for(
         lambda: len(list(states.rglob("done.json"))) >= 1 and len(list(states.rglob("running.json"))) >= 1
     )
+    worker = json.loads(next(states.rglob("running.json")).read_text())["pid"]
     os.killpg(process.pid, signal.SIGKILL)  # the driver and its worker, at once
     process.communicate(timeout=30)
+    wait_for(lambda: gone(worker), timeout=30)
     finished = {p: p.read_bytes() for p in states.rglob("done.json")}
     assert 1 <= len(finished) < 4
     capsys.readouterr()

@@ -122,6 +122,10 @@ def _alive(pid: Any, host: Any) -> bool | None:
         return False
     except PermissionError:
         return True
+    with contextlib.suppress(OSError):  # a killed process that nobody has reaped yet is a zombie: not running
+        with open(f"/proc/{pid}/status", encoding="utf-8") as handle:
+            if "State:\tZ" in handle.read():
+                return False
     return True
 
 
