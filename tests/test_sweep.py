@@ -120,7 +120,7 @@ def no_partial_files(out: Path) -> bool:
 
 @pytest.mark.slow
 def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys):
-    path = write(tmp_path, TABULAR + PPO.format(trials=1, steps=256, psis="[0.0, 0.15]"))
+    path = write(tmp_path, TABULAR + PPO.format(trials=2, steps=256, psis="[0.0, 0.15]"))
     one = tmp_path / "one"
     assert main(["sweep", str(path), "--out", str(one), "--workers", "1", "--quiet"]) == 0
     two = tmp_path / "two"
@@ -136,7 +136,7 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
     assert "seconds" not in json.dumps(combined)  # wall-clock figures live in timings.json only
     capsys.readouterr()
     assert main(["status", str(ray)]) == 0
-    assert "6 done, 0 running, 0 failed, 0 pending (6 jobs)" in capsys.readouterr().out
+    assert "8 done, 0 running, 0 failed, 0 pending (8 jobs)" in capsys.readouterr().out
     assert main(["report", str(one), "--reps", "200"]) == 0
     report = (one / "report.md").read_text()
     assert "across-trial std" in report and "psi = 0.1, lr_sigma = 0.01" in report and "p = " in report
