@@ -110,6 +110,23 @@ def test_shipped_sweeps_parse_and_reproduce_is_the_papers_setting():
 
 
 # ------------------------------------------------------------------------------------------------- backends
+def loopback_only() -> list[str]:
+    """The command prefix that runs a process in a network namespace of its own, with only the loopback interface.
+
+    Ray binds its servers to every interface and advertises the host's address even when told 127.0.0.1, so the
+    Ray tests run it where 127.0.0.1 is the only address there is: nothing can reach, or be sent to, any other
+    host. Where no namespace can be made (``unshare`` needs root), the Ray tests are skipped rather than run open.
+    """
+    prefix = ["unshare", "--net", "--", "sh", "-c", 'ip link set lo up && exec "$@"', "sh"]
+    try:
+        probe = subprocess.run([*prefix, "true"], capture_output=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        probe = None
+    if probe is None or probe.returncode != 0:
+        pytest.skip("Ray tests run only in a loopback-only network namespace (unshare --net needs root)")
+    return prefix
+
+
 def summary_bytes(out: Path) -> dict[str, bytes]:
     return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("summary.json"))}
 
@@ -126,7 +143,9 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
     two = tmp_path / "two"
     assert main(["sweep", str(path), "--out", str(two), "--workers", "2", "--quiet"]) == 0
     ray = tmp_path / "ray"
-    assert main(["sweep", str(path), "--out", str(ray), "--backend", "ray", "--workers", "2", "--quiet"]) == 0
+    process = sweep_process(path, ray, "--backend", "ray", "--workers", "2", prefix=loopback_only())
+    _, err = process.communicate(timeout=600)
+    assert process.returncode == 0, err
     assert summary_bytes(one) == summary_bytes(two) == summary_bytes(ray)
     assert set(summary_bytes(one)) == {"summary.json", "ac/summary.json", "ppo/summary.json"}
     assert (one / "ac" / "returns.npz").read_bytes() == (ray / "ac" / "returns.npz").read_bytes()
@@ -143,9 +162,22 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
     assert (one / "report" / "00-ac-intervals.png").stat().st_size > 1000
 
 
-def sweep_process(path: Path, out: Path, *extra: str, **kwargs) -> subprocess.Popen:
+def sweep_process(
+    path: Path, out: Path, *extra: str, prefix: list[str] | None = None, **kwargs
+) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    argv = [sys.executable, "-m", "safevar.cli", "sweep", str(path), "--out", str(out), "--quiet", *extra]
+    argv = [
+        *(prefix or []),
+        sys.executable,
+        "-m",
+        "safevar.cli",
+        "sweep",
+        str(path),
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    argv += extra
     return subprocess.Popen(
         argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs
     )
@@ -169,11 +201,12 @@ def gone(pid: int) -> bool:
 def kill_a_worker_mid_job(tmp_path: Path, backend: str) -> None:
     path = write(tmp_path, "name = 'kill'\n" + PPO.format(trials=1, steps=128 * 40, psis="[0.15]"))
     out = tmp_path / backend
-    process = sweep_process(path, out, "--backend", backend, "--workers", "1")
+    prefix = loopback_only() if backend == "ray" else None
+    process = sweep_process(path, out, "--backend", backend, "--workers", "1", prefix=prefix)
     job = out / "jobs" / "ppo" / "psi0p15" / "trial-0"
     wait_for(lambda: (job / "checkpoint.pt").is_file() and (job / "running.json").is_file())
     pid = json.loads((job / "running.json").read_text())["pid"]
-    assert pid != process.pid
+    assert pid != process.pid  # (unshare execs the driver, so process.pid is the driver's pid either way)
     os.kill(pid, signal.SIGKILL)  # mid-job: the checkpoint is there, training goes on
     _, err = process.communicate(timeout=180)
     assert process.returncode == 0, err
