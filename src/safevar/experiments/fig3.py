@@ -1,0 +1,275 @@
+"""``safevar reproduce fig3``: the paper's Fig. 3 (Safe PPO on MuJoCo) at the paper's number of trials, with the
+statistics that say whether the variance penalty really lowers the spread.
+
+The training is data: the shipped sweep ``reproduce-fig3-<scale>.toml`` (``full``: HalfCheetah-v5, 20 trials x psi
+{0, 0.1, 0.15, 0.2}, and Humanoid-v5, 5 trials x psi {0, 0.05, 0.1}, 1M steps each; ``quick``: a minutes-long
+version on HalfCheetah-v5), run by the sweep engine into ``DIR`` and resumable at any point (``--resume``). Then,
+per environment:
+
+1. every trial's final policy is evaluated on fresh episodes (``safevar evaluate``'s rollouts; 100 episodes at
+   ``full``), once: the evaluation is saved beside the trial and reused on resume;
+2. the small per-trial files (``metrics.csv``, ``episodes.csv``, ``evaluation.json``; no checkpoints) are copied to
+   ``DIR/results/<env>/psi-<psi>/trial-<k>/``: this tree is what ``benchmarks/results/fig3/`` commits;
+3. :func:`analyse` reads that tree only, and writes ``DIR/<env>/summary.json``, ``fig3.png`` (the learning curves,
+   mean +- 1 std across trials per psi, with the inset bar chart of the across-trial std averaged over training),
+   ``score.png`` and ``score_std.png``. ``safevar reproduce fig3 --redraw RESULTS`` redraws from such a tree without
+   training.
+
+``summary.json`` per psi: the final score (mean return of the last 100 training episodes) mean and across-trial
+std (sample std, ddof 1) with a bootstrap 95% interval, the within-policy std and CVaR(10%) of the evaluation
+returns (means over trials, bootstrap intervals), and for each psi > 0 the test of "the spread across trials is
+lower than at psi = 0": the one-sided Brown-Forsythe p-value and the bootstrap interval of the std ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safevar.io import read_json, save_figure, write_json
+
+SCALES = ("full", "quick")
+EVAL_EPISODES = {"full": 100, "quick": 10}
+EVAL_SEED = 10_000
+CVAR_ALPHA = 0.1
+EVALUATION_FILE = "evaluation.json"
+SMALL_FILES = ("metrics.csv", "episodes.csv", EVALUATION_FILE, "config.json")
+RESULTS_DIR = "results"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``reproduce fig3`` (added to ``safevar reproduce``)."""
+    parser.add_argument("--scale", choices=SCALES, help="fig3: full (hours, the default) or quick (minutes)")
+    parser.add_argument("--resume", action="store_true", help="fig3: continue an interrupted reproduction")
+    parser.add_argument(
+        "--workers", type=int, help="fig3: training processes at once (default: one per core)"
+    )
+    parser.add_argument(
+        "--redraw",
+        metavar="RESULTS",
+        type=Path,
+        help="fig3: redraw the figures and summary from a results tree (e.g. benchmarks/results/fig3); no training",
+    )
+
+
+# ----------------------------------------------------------------------------------------------- reproduce
+def reproduce(
+    out: Path, scale: str = "full", *, resume: bool = False, workers: int | None = None, progress: bool = True
+) -> dict[str, Any]:
+    """Train (or resume) the shipped fig3 sweep into ``out``, evaluate, export the small files and analyse."""
+    from safevar.experiments import sweep
+
+    if scale not in SCALES:
+        raise ValueError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
+    name = f"reproduce-fig3-{scale}"
+    spec = sweep.parse(sweep.shipped_sweep(name + ".toml"), name + ".toml")
+    if not resume and (out / sweep.PLAN_FILE).is_file():
+        raise ValueError(f"{out} holds a fig3 reproduction already: pass --resume to continue it")
+    sweep.run_sweep(spec, out, workers=workers, resume=resume, progress=progress)
+    summaries = {}
+    for experiment in spec.experiments:
+        export(out, experiment, EVAL_EPISODES[scale], progress=progress)
+        summaries[experiment.name] = analyse(out / RESULTS_DIR / experiment.name, out / experiment.name)
+    write_json(out / "fig3_summary.json", {"scale": scale, "environments": summaries})
+    return summaries
+
+
+def _trial_dirs(out: Path, experiment: Any) -> list[tuple[float, int, Path]]:
+    """(psi, trial, folder) of every trial of an experiment of a finished sweep, from its plan."""
+    from safevar.experiments.sweep import PLAN_FILE
+
+    rows = []
+    for job in read_json(out / PLAN_FILE)["jobs"]:
+        if job["experiment"] != experiment.name:
+            continue
+        for k in job["trials"]:
+            rows.append((float(job["config"]["psi"]), int(k), out / job["workdir"] / f"trial-{k}"))
+    return sorted(rows)
+
+
+def export(out: Path, experiment: Any, episodes: int, progress: bool = True) -> Path:
+    """Evaluate each trial's final policy (once; the result is kept beside its checkpoint) and copy the small
+    per-trial files to ``out/results/<experiment>/psi-<psi>/trial-<k>/``."""
+    from tqdm import tqdm
+
+    trials = _trial_dirs(out, experiment)
+    root = out / RESULTS_DIR / experiment.name
+    for psi, k, folder in tqdm(
+        trials, desc=f"evaluate {experiment.name}", disable=not progress, unit="trial"
+    ):
+        evaluation = folder / EVALUATION_FILE
+        if not evaluation.is_file() or read_json(evaluation).get("episodes") != episodes:
+            write_json(evaluation, evaluate_trial(folder, episodes))
+        target = root / f"psi-{psi:g}" / f"trial-{k}"
+        target.mkdir(parents=True, exist_ok=True)
+        for name in SMALL_FILES:
+            if (folder / name).is_file():
+                shutil.copyfile(folder / name, target / name)
+    return root
+
+
+def evaluate_trial(folder: Path, episodes: int) -> dict[str, Any]:
+    """Fresh episodes of one trial's final policy (observation statistics frozen, actions sampled)."""
+    from safevar.analysis.risk import cvar
+    from safevar.deep.safe_ppo import CHECKPOINT_NAME, evaluate, load_checkpoint
+
+    ckpt = load_checkpoint(folder / CHECKPOINT_NAME)
+    returns = np.asarray(evaluate(ckpt, episodes, seed=EVAL_SEED), dtype=float)
+    return {
+        "env_id": ckpt["config"]["env"],
+        "psi": float(ckpt["config"]["psi"]),
+        "seed": int(ckpt["config"]["seed"]),
+        "trained_steps": int(ckpt["global_step"]),
+        "episodes": int(returns.size),
+        "eval_seed": EVAL_SEED,
+        "mean": float(returns.mean()),
+        "std": float(returns.std(ddof=1)) if returns.size > 1 else float("nan"),
+        "cvar_10": cvar(returns, CVAR_ALPHA),
+        "returns": returns.tolist(),
+    }
+
+
+# ------------------------------------------------------------------------------------------------- analyse
+def load_results(root: Path) -> dict[float, list[dict[str, Any]]]:
+    """The per-trial files of one environment: ``{psi: [{"trial", "steps", "score", "final_score",
+    "evaluation"}, ...]}``, trials in order."""
+    from safevar.experiments.safe_ppo_run import load_trial
+
+    if not root.is_dir():
+        raise NotADirectoryError(f"no results folder {root}")
+    found: dict[float, list[dict[str, Any]]] = {}
+    for psi_dir in sorted(root.glob("psi-*")):
+        psi = float(psi_dir.name[len("psi-") :])
+        trial_dirs = sorted(psi_dir.glob("trial-*"), key=lambda p: int(re.sub(r"\D", "", p.name) or 0))
+        for trial_dir in trial_dirs:
+            if not (trial_dir / "metrics.csv").is_file():
+                continue
+            trial = load_trial(trial_dir)
+            evaluation = trial_dir / EVALUATION_FILE
+            trial["trial"] = trial_dir.name
+            trial["evaluation"] = read_json(evaluation) if evaluation.is_file() else None
+            found.setdefault(psi, []).append(trial)
+    if not found:
+        raise FileNotFoundError(f"no psi-*/trial-*/metrics.csv below {root}")
+    return dict(sorted(found.items()))
+
+
+def analyse(root: Path, out: Path, *, reps: int = 2000, env_id: str | None = None) -> dict[str, Any]:
+    """Fig. 3 and its statistics from a results tree ``root`` (one environment); written to ``out``."""
+    from safevar.analysis import stats
+    from safevar.analysis.risk import std_across_trials
+
+    results = load_results(root)
+    if env_id is None:
+        first = next(iter(results.values()))[0]["evaluation"]
+        env_id = first["env_id"] if first else root.name
+    finals = {psi: np.array([t["final_score"] for t in trials]) for psi, trials in results.items()}
+    curves, per_psi = {}, []
+    for psi, trials in results.items():
+        length = min(len(t["score"]) for t in trials)
+        steps = trials[0]["steps"][:length]
+        scores = np.stack([t["score"][:length] for t in trials])
+        curves[psi] = (steps, scores)
+        band = std_across_trials(scores) if len(trials) > 1 else np.full(length, np.nan)
+        valid = np.isfinite(band)
+        entry: dict[str, Any] = {
+            "psi": psi,
+            "trials": len(trials),
+            "steps": int(steps[-1]) if length else 0,
+            "final_scores": finals[psi].tolist(),
+            "final_score_mean": float(finals[psi].mean()),
+            "final_score_std": float(np.std(finals[psi], ddof=1)) if len(trials) > 1 else float("nan"),
+            "averaged_across_trial_std": float(band[valid].mean()) if valid.any() else float("nan"),
+        }
+        if len(trials) > 1:
+            interval = stats.std_interval(finals[psi], reps=reps)
+            entry["final_score_std_ci95"] = [interval.low, interval.high]
+        evaluations = [t["evaluation"] for t in trials]
+        if all(e is not None and len(e.get("returns", [])) > 1 for e in evaluations) and len(trials) > 1:
+            width = min(len(e["returns"]) for e in evaluations)
+            risk = stats.within_policy(
+                np.array([e["returns"][:width] for e in evaluations]), CVAR_ALPHA, reps=reps
+            )
+            entry.update(
+                {
+                    "evaluation_episodes": width,
+                    "evaluation_mean": float(np.mean([e["mean"] for e in evaluations])),
+                    "within_policy_std": risk.std.value,
+                    "within_policy_std_ci95": [risk.std.low, risk.std.high],
+                    "cvar_10": risk.cvar.value,
+                    "cvar_10_ci95": [risk.cvar.low, risk.cvar.high],
+                }
+            )
+        per_psi.append(entry)
+    base = finals.get(0.0)
+    for entry in per_psi:
+        if entry["psi"] == 0 or base is None or len(base) < 2 or entry["trials"] < 2:
+            continue
+        test = stats.brown_forsythe(base, finals[entry["psi"]])
+        ratio = stats.std_ratio(base, finals[entry["psi"]], reps=reps)
+        entry["spread_test"] = {
+            "hypothesis": "the final score spreads less across trials than at psi = 0",
+            "brown_forsythe_statistic": test.statistic,
+            "p_value_one_sided": test.p_less,
+            "p_value_two_sided": test.p_two_sided,
+            "std_ratio": ratio.value,
+            "std_ratio_ci95": [ratio.low, ratio.high],
+        }
+    summary = {
+        "env": env_id,
+        "score": "mean raw return of the last 100 training episodes; std: sample std (ddof=1) across trials",
+        "intervals": "percentile bootstrap over trials, 95%",
+        "psi": per_psi,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "summary.json", summary)
+    _draw(curves, per_psi, env_id, out)
+    return summary
+
+
+def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from safevar.experiments.safe_ppo_run import score_figure, std_axes, std_figure
+
+    save_figure(score_figure(curves, env_id), out / "score.png", dpi=100)
+    save_figure(std_figure(per_psi, env_id), out / "score_std.png", dpi=100)
+    fig = score_figure(curves, env_id)
+    ax = fig.axes[0]
+    ax.set_title(f"Fig. 3, Safe PPO on {env_id}: score, mean \u00b11 std across trials")
+    inset = ax.inset_axes([0.62, 0.08, 0.35, 0.36])
+    std_axes(per_psi, ax=inset)
+    inset.set_title("averaged across-trial std", fontsize=8)
+    inset.set_xlabel("")
+    inset.set_ylabel("std", fontsize=8)
+    inset.tick_params(labelsize=7)
+    inset.get_legend().remove()
+    save_figure(fig, out / "fig3.png", dpi=110)
+    plt.close("all")
+
+
+def print_summary(summaries: dict[str, dict[str, Any]], file: Any = None) -> None:
+    file = sys.stdout if file is None else file
+    for name, summary in summaries.items():
+        print(f"{name} ({summary['env']})", file=file)
+        print(
+            f"{'psi':>6} {'trials':>6} {'score':>9} {'std [95% CI]':>24} {'within std':>11} {'CVaR10':>9} "
+            f"{'p(std<)':>8}",
+            file=file,
+        )
+        for row in summary["psi"]:
+            ci = row.get("final_score_std_ci95", [float("nan")] * 2)
+            p = row.get("spread_test", {}).get("p_value_one_sided", float("nan"))
+            std_text = f"{row['final_score_std']:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]"
+            print(
+                f"{row['psi']:>6g} {row['trials']:>6d} {row['final_score_mean']:>9.1f} {std_text:>24} "
+                f"{row.get('within_policy_std', float('nan')):>11.1f} {row.get('cvar_10', float('nan')):>9.1f} "
+                f"{p:>8.3f}",
+                file=file,
+            )
