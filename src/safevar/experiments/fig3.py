@@ -236,7 +236,7 @@ def analyse(root: Path, out: Path, *, reps: int = 2000, env_id: str | None = Non
 def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from safevar.experiments.safe_ppo_run import score_figure, std_axes, std_figure
+    from safevar.experiments.safe_ppo_run import _colour, score_figure, std_figure
 
     save_figure(score_figure(curves, env_id), out / "score.png", dpi=100)
     save_figure(std_figure(per_psi, env_id), out / "score_std.png", dpi=100)
@@ -244,12 +244,17 @@ def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -
     ax = fig.axes[0]
     ax.set_title(f"Fig. 3, Safe PPO on {env_id}: score, mean \u00b11 std across trials")
     inset = ax.inset_axes([0.62, 0.08, 0.35, 0.36])
-    std_axes(per_psi, ax=inset)
+    values = [row["averaged_across_trial_std"] for row in per_psi]
+    colours = [_colour(row["psi"], [r["psi"] for r in per_psi]) for row in per_psi]
+    bars = inset.bar(range(len(values)), values, color=colours)
+    inset.bar_label(bars, fmt="%.0f", fontsize=7)
+    finite = [v for v in values if np.isfinite(v)]
+    if finite:
+        inset.set_ylim(0, 1.35 * max(finite))
+    inset.set_xticks(range(len(values)), [f"{row['psi']:g}" for row in per_psi], fontsize=7)
     inset.set_title("averaged across-trial std", fontsize=8)
-    inset.set_xlabel("")
-    inset.set_ylabel("std", fontsize=8)
+    inset.set_xlabel("psi", fontsize=7)
     inset.tick_params(labelsize=7)
-    inset.get_legend().remove()
     save_figure(fig, out / "fig3.png", dpi=110)
     plt.close("all")
 
