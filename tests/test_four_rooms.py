@@ -15,7 +15,7 @@ from safevar.envs import ENV_ID, FOUR_ROOMS_FROZEN, FourRoomsEnv, build_model, p
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 MOVES = {UP: (-1, 0), DOWN: (1, 0), LEFT: (0, -1), RIGHT: (0, 1)}
 
-# The map exactly as REFERENCE.md draws it (the goal cell is a blank there: row 7, col 9).
+# The map exactly as docs/background.md draws it (the goal cell is a blank there: row 7, col 9).
 PAPER_MAP = [
     "wwwwwwwwwwwww",
     "w     w     w",

@@ -168,6 +168,10 @@ def test_other_environments_through_the_model_conversion(tmp_path):
     ("flags", "message"),
     [
         (["--psi", "-0.1"], "psi must be >= 0"),
+        (["--psi", "inf"], "psi must be a finite number, got inf"),
+        (["--psi", "0", "nan"], "psi must be a finite number, got nan"),
+        (["--lr-sigma", "inf"], "lr_sigma must be a finite number"),
+        (["--q-init=-inf"], "q_init must be a finite number"),
         (["--temperature", "0"], "temperature must be > 0"),
         (["--temperature", "-1"], "temperature must be > 0"),
         (["--gamma", "1.5"], "gamma must be in [0, 1]"),

@@ -7,10 +7,11 @@ A softmax actor ``pi(a|s) = softmax(theta[s] / temperature)`` follows the gradie
   time limit truncates the episode (a time limit is not a terminal state).
 - ``sigma``: ``delta^sigma_t = delta_t^2 + gamma_bar * sigma(s', a') - sigma(s, a)``, ``gamma_bar = (gamma*lambda)^2``
   (eq. 1, the direct estimate of Sherstan et al. 2018).
-- Actor:     ``theta[s] += lr_theta * (Q(s, a) - psi * sigma(s, a)) * grad log pi(a|s)``, with
-  ``grad_theta[s, b] log pi(a|s) = (1[b = a] - pi(b|s)) / temperature`` (eq. 3).
+- Actor:     ``theta[s, b] += lr_theta * (Q(s, a) - psi * sigma(s, a)) * (1[b = a] - pi(b|s))`` (eq. 3): the
+  gradient of ``log pi(a|s)`` with respect to the logits ``theta[s] / temperature``, as in the authors' code (the
+  gradient with respect to ``theta`` itself is this divided by the temperature).
 
-Choices the paper leaves open, and where this differs from the authors' code (REFERENCE.md):
+Choices the paper leaves open, and where this differs from the authors' code (docs/background.md):
 
 - ``traces=True`` (the 2019 code): accumulating eligibility traces on both critics, decaying by ``gamma * lambda``
   for Q and by ``gamma_bar`` for sigma, reset at each episode start. A pair whose two traces have both decayed
@@ -31,8 +32,11 @@ Choices the paper leaves open, and where this differs from the authors' code (RE
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -74,6 +78,10 @@ class Config:
     seed: int = arg(0, "seed of every random draw; each trial gets its own stream from it")
 
     def __post_init__(self) -> None:
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, float):
+                check(math.isfinite(value), f"{field.name} must be a finite number, got {value}")
         check(self.psi >= 0, f"psi must be >= 0, got {self.psi}")
         check(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         check(0.0 <= self.lam <= 1.0, f"lam (lambda) must be in [0, 1], got {self.lam}")
@@ -144,23 +152,104 @@ def _outputs(config: Config):
     return np.zeros(shape), np.zeros(shape), np.zeros(shape, np.int64), np.zeros(shape, np.int64)
 
 
-def _result(config, model, q, second, theta, outs, steps, seconds) -> Result:
+def _result(config: Config, model: TabularModel, tables: Tables, curves: Curves, seconds: float) -> Result:
+    q, second, theta = tables
     sigma = second - q * q if config.variance == "indirect" else second
-    returns, discounted, lengths, frozen = outs
     return Result(
         q=q,
         sigma=sigma,
         theta=theta,
         policy=policy_from_theta(theta, config.temperature),
-        returns=returns,
-        discounted_returns=discounted,
-        episode_lengths=lengths,
-        frozen_steps=frozen,
-        steps=steps,
+        returns=curves.returns,
+        discounted_returns=curves.discounted_returns,
+        episode_lengths=curves.episode_lengths,
+        frozen_steps=curves.frozen_steps,
+        steps=curves.steps,
         config=config,
         seed=config.seed,
         seconds=seconds,
         model=model,
+    )
+
+
+class KernelModel(NamedTuple):
+    """The environment as the compiled kernel samples it (the arrays of :class:`~safevar.envs.model.SparseModel`)."""
+
+    next_state: NDArray[np.int64]  # [S, A, K]: the K possible successors of (s, a)
+    cum_prob: NDArray[np.float64]  # [S, A, K]: their cumulative probabilities
+    reward_mean: NDArray[np.float64]  # [S, A, K]
+    reward_std: NDArray[np.float64]  # [S, A, K]
+    terminal: NDArray[np.bool_]  # [S]
+    start_cum: NDArray[np.float64]  # [S]: cumulative start distribution
+    frozen: NDArray[np.bool_]  # [S]
+
+
+class Hyper(NamedTuple):
+    """The hyper-parameters of one run, in the kernel's terms (every field a plain float, int or bool)."""
+
+    gamma: float
+    gamma_bar: float
+    lr_q: float
+    lr_sigma: float
+    lr_theta: float
+    temperature: float
+    psi: float
+    decay_q: float  # trace decay of Q, gamma * lambda
+    decay_sigma: float  # trace decay of the variance critic, gamma_bar
+    trace_cutoff: float
+    traces: bool
+    estimator: int  # DIRECT or INDIRECT
+    max_steps: int
+
+
+class Tables(NamedTuple):
+    """The learned tables, ``[trials, S, A]`` each; the kernel updates them in place."""
+
+    q: NDArray[np.float64]
+    # the variance critic's table: sigma (direct) or the second moment M (indirect)
+    second: NDArray[np.float64]
+    theta: NDArray[np.float64]
+
+
+class Curves(NamedTuple):
+    """Per-episode records ``[trials, episodes]`` and transitions per trial ``[trials]``, filled by the kernel."""
+
+    returns: NDArray[np.float64]
+    discounted_returns: NDArray[np.float64]
+    episode_lengths: NDArray[np.int64]
+    frozen_steps: NDArray[np.int64]
+    steps: NDArray[np.int64]
+
+
+# The variance estimators as the kernel knows them (numba compares integers; one name per mode).
+DIRECT = 0
+INDIRECT = 1
+_ESTIMATOR_CODES = {"direct": DIRECT, "indirect": INDIRECT}
+
+
+def kernel_model(model: TabularModel) -> KernelModel:
+    sp = model.sparse()
+    return KernelModel(
+        sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum, sp.frozen
+    )
+
+
+def hyper(config: Config) -> Hyper:
+    """The kernel's view of ``config``: derived quantities computed once, as the reference computes them."""
+    return Hyper(
+        gamma=float(config.gamma),
+        gamma_bar=float(config.gamma_bar),
+        lr_q=float(config.critic_lr),
+        lr_sigma=float(config.lr_sigma),
+        lr_theta=float(config.lr_theta),
+        temperature=float(config.temperature),
+        psi=float(config.psi),
+        decay_q=float(config.gamma * config.lam),
+        decay_sigma=float(config.gamma_bar),
+        trace_cutoff=float(config.trace_cutoff),
+        traces=bool(config.traces),
+        estimator=_ESTIMATOR_CODES[config.variance],
+        max_steps=int(config.max_steps),
     )
 
 
@@ -180,69 +269,56 @@ def train(
 
     model = make_model(env, **env_kwargs)
     _check_model(model)
-    sp = model.sparse()
-    q, second, theta = _initial_tables(config, model)
-    outs = _outputs(config)
-    steps = np.zeros(config.trials, np.int64)
+    env_arrays, h = kernel_model(model), hyper(config)
+    tables = Tables(*_initial_tables(config, model))
+    curves = Curves(*_outputs(config), np.zeros(config.trials, np.int64))
     rng = trial_seeds(config.seed, config.trials)
     started = time.perf_counter()
     bar = tqdm(total=config.episodes, desc=f"safe-ac psi={config.psi:g}", unit="ep", disable=not progress)
     for first in range(0, config.episodes, chunk_episodes):
         count = min(chunk_episodes, config.episodes - first)
-        _train_kernel(
-            sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum, sp.frozen,
-            q, second, theta, rng, first, count, config.max_steps,
-            *(float(x) for x in (config.gamma, config.gamma_bar, config.critic_lr, config.lr_sigma)),
-            *(float(x) for x in (config.lr_theta, config.temperature, config.psi)),
-            float(config.gamma * config.lam), float(config.gamma_bar), float(config.trace_cutoff),
-            bool(config.traces), config.variance == "indirect",
-            *outs, steps,
-        )  # fmt: skip
+        _train_kernel(env_arrays, h, tables, curves, rng, first, count)
         bar.update(count)
     bar.close()
-    return _result(config, model, q, second, theta, outs, steps, time.perf_counter() - started)
+    return _result(config, model, tables, curves, time.perf_counter() - started)
 
 
 @njit(cache=True)
-def _run_trial(
-    t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
-    q, second, theta, rng, first, count, max_steps,
-    gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, cutoff, traces, indirect,
-    returns, discounted, lengths, frozen_steps, steps,
-):  # fmt: skip
+def _run_trial(t, env, h, tables, curves, rng, first, count):
+    q, second, theta = tables.q[t], tables.second[t], tables.theta[t]
     S, A = q.shape
     q_flat, second_flat = q.reshape(S * A), second.reshape(S * A)  # views of the same tables
     # pi[s] is kept equal to softmax(theta[s] / temperature): recomputed only when the actor changes theta[s].
     pi = np.empty((S, A))
     for state in range(S):
-        softmax_row(theta[state], temperature, pi[state])
+        softmax_row(theta[state], h.temperature, pi[state])
     trace_q = np.zeros(S * A)
     trace_s = np.zeros(S * A)
     listed = np.zeros(S * A, np.bool_)
     active = np.empty(S * A, np.int64)  # the pairs with a non-zero trace this episode, in first-visit order
     for ep in range(first, first + count):
-        s = sample_start(rng, t, start_cum)
+        s = sample_start(rng, t, env.start_cum)
         a = sample_probs(rng, t, pi[s])
         ret, disc_ret, discount, n_active, n_frozen, k = 0.0, 0.0, 1.0, 0, 0, 0
-        while k < max_steps:
-            s2, r = sample_step(rng, t, s, a, next_state, cum_prob, r_mean, r_std)
+        while k < h.max_steps:
+            s2, r = sample_step(rng, t, s, a, env.next_state, env.cum_prob, env.reward_mean, env.reward_std)
             k += 1
-            if frozen[s]:
+            if env.frozen[s]:
                 n_frozen += 1
             ret += r
             disc_ret += discount * r
-            discount *= gamma
-            done = terminal[s2]
+            discount *= h.gamma
+            done = env.terminal[s2]
             a2, q_next, second_next = 0, 0.0, 0.0
             if not done:
                 a2 = sample_probs(rng, t, pi[s2])
                 q_next, second_next = q[s2, a2], second[s2, a2]
-            delta = r + gamma * q_next - q[s, a]
-            if indirect:
-                delta_s = r * r + 2.0 * gamma * r * q_next + gamma * gamma * second_next - second[s, a]
+            delta = r + h.gamma * q_next - q[s, a]
+            if h.estimator == INDIRECT:
+                delta_s = r * r + 2.0 * h.gamma * r * q_next + h.gamma * h.gamma * second_next - second[s, a]
             else:
-                delta_s = delta * delta + gamma_bar * second_next - second[s, a]
-            if traces:
+                delta_s = delta * delta + h.gamma_bar * second_next - second[s, a]
+            if h.traces:
                 i = s * A + a
                 if not listed[i]:
                     listed[i] = True
@@ -253,13 +329,12 @@ def _run_trial(
                 j = 0
                 while j < n_active:
                     idx = active[j]
-                    q_flat[idx] += lr_q * delta * trace_q[idx]
-                    second_flat[idx] += lr_s * delta_s * trace_s[idx]
-                    trace_q[idx] *= decay_q
-                    trace_s[idx] *= decay_s
-                    if (
-                        trace_q[idx] < cutoff and trace_s[idx] < cutoff
-                    ):  # drop it: swap in the last active pair
+                    q_flat[idx] += h.lr_q * delta * trace_q[idx]
+                    second_flat[idx] += h.lr_sigma * delta_s * trace_s[idx]
+                    trace_q[idx] *= h.decay_q
+                    trace_s[idx] *= h.decay_sigma
+                    if trace_q[idx] < h.trace_cutoff and trace_s[idx] < h.trace_cutoff:
+                        # drop it: swap in the last active pair
                         trace_q[idx] = 0.0
                         trace_s[idx] = 0.0
                         listed[idx] = False
@@ -268,14 +343,14 @@ def _run_trial(
                     else:
                         j += 1
             else:
-                q[s, a] += lr_q * delta
-                second[s, a] += lr_s * delta_s
-            variance = second[s, a] - q[s, a] * q[s, a] if indirect else second[s, a]
-            step = lr_theta * (q[s, a] - psi * variance)
+                q[s, a] += h.lr_q * delta
+                second[s, a] += h.lr_sigma * delta_s
+            variance = second[s, a] - q[s, a] * q[s, a] if h.estimator == INDIRECT else second[s, a]
+            step = h.lr_theta * (q[s, a] - h.psi * variance)
             for b in range(A):
                 indicator = 1.0 if b == a else 0.0
                 theta[s, b] += step * (indicator - pi[s, b])
-            softmax_row(theta[s], temperature, pi[s])
+            softmax_row(theta[s], h.temperature, pi[s])
             s, a = s2, a2
             if done:
                 break
@@ -284,27 +359,17 @@ def _run_trial(
             trace_q[idx] = 0.0
             trace_s[idx] = 0.0
             listed[idx] = False
-        returns[t, ep] = ret
-        discounted[t, ep] = disc_ret
-        lengths[t, ep] = k
-        frozen_steps[t, ep] = n_frozen
-        steps[t] += k
+        curves.returns[t, ep] = ret
+        curves.discounted_returns[t, ep] = disc_ret
+        curves.episode_lengths[t, ep] = k
+        curves.frozen_steps[t, ep] = n_frozen
+        curves.steps[t] += k
 
 
 @njit(parallel=True, cache=True)
-def _train_kernel(
-    next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
-    q, second, theta, rng, first, count, max_steps,
-    gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, cutoff, traces, indirect,
-    returns, discounted, lengths, frozen_steps, steps,
-):  # fmt: skip
-    for t in prange(q.shape[0]):
-        _run_trial(
-            t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
-            q[t], second[t], theta[t], rng, first, count, max_steps,
-            gamma, gamma_bar, lr_q, lr_s, lr_theta, temperature, psi, decay_q, decay_s, cutoff, traces, indirect,
-            returns, discounted, lengths, frozen_steps, steps,
-        )  # fmt: skip
+def _train_kernel(env, h, tables, curves, rng, first, count):
+    for t in prange(tables.q.shape[0]):
+        _run_trial(t, env, h, tables, curves, rng, first, count)
 
 
 def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env_kwargs) -> Result:
@@ -316,67 +381,69 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
     """
     model = make_model(env, **env_kwargs)
     _check_model(model)
-    sp = model.sparse()
+    env_arrays, h = kernel_model(model), hyper(config)
     S, A = model.n_states, model.n_actions
-    q_all, second_all, theta_all = _initial_tables(config, model)
-    returns, discounted, lengths, frozen_steps = outs = _outputs(config)
-    steps = np.zeros(config.trials, np.int64)
+    tables = Tables(*_initial_tables(config, model))
+    curves = Curves(*_outputs(config), np.zeros(config.trials, np.int64))
     rng = trial_seeds(config.seed, config.trials)
-    gamma, gamma_bar, psi, temperature = config.gamma, config.gamma_bar, config.psi, config.temperature
-    indirect = config.variance == "indirect"
     started = time.perf_counter()
     for t in range(config.trials):
-        q, second, theta = q_all[t], second_all[t], theta_all[t]
+        q, second, theta = tables.q[t], tables.second[t], tables.theta[t]
         probs = np.empty(A)
 
         def act(state: int, theta=theta, probs=probs, t=t) -> int:
-            softmax_row(theta[state], temperature, probs)
+            softmax_row(theta[state], h.temperature, probs)
             return sample_probs(rng, t, probs)
 
         for ep in range(config.episodes):
             trace_q = np.zeros((S, A))
             trace_s = np.zeros((S, A))
-            s = sample_start(rng, t, sp.start_cum)
+            s = sample_start(rng, t, env_arrays.start_cum)
             a = act(s)
             discount = 1.0
-            for k in range(1, config.max_steps + 1):
-                s2, r = sample_step(rng, t, s, a, sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std)
-                frozen_steps[t, ep] += int(model.frozen[s])
-                returns[t, ep] += r
-                discounted[t, ep] += discount * r
-                discount *= gamma
+            for k in range(1, h.max_steps + 1):
+                s2, r = sample_step(
+                    rng, t, s, a, env_arrays.next_state, env_arrays.cum_prob, env_arrays.reward_mean,
+                    env_arrays.reward_std,
+                )  # fmt: skip
+                curves.frozen_steps[t, ep] += int(model.frozen[s])
+                curves.returns[t, ep] += r
+                curves.discounted_returns[t, ep] += discount * r
+                discount *= h.gamma
                 done = bool(model.terminal[s2])
                 a2 = 0 if done else act(s2)
                 q_next = 0.0 if done else q[s2, a2]
                 second_next = 0.0 if done else second[s2, a2]
                 # Critics: TD errors of Q and of the variance (or second moment) critic.
-                delta = r + gamma * q_next - q[s, a]
-                if indirect:
-                    delta_s = r * r + 2.0 * gamma * r * q_next + gamma * gamma * second_next - second[s, a]
+                delta = r + h.gamma * q_next - q[s, a]
+                if h.estimator == INDIRECT:
+                    delta_s = (
+                        r * r + 2.0 * h.gamma * r * q_next + h.gamma * h.gamma * second_next - second[s, a]
+                    )
                 else:
-                    delta_s = delta * delta + gamma_bar * second_next - second[s, a]
-                if config.traces:
+                    delta_s = delta * delta + h.gamma_bar * second_next - second[s, a]
+                if h.traces:
                     trace_q[s, a] += 1.0
                     trace_s[s, a] += 1.0
-                    q += config.critic_lr * delta * trace_q
-                    second += config.lr_sigma * delta_s * trace_s
-                    trace_q *= config.gamma * config.lam
-                    trace_s *= gamma_bar
-                    negligible = (trace_q < config.trace_cutoff) & (trace_s < config.trace_cutoff)
+                    q += h.lr_q * delta * trace_q
+                    second += h.lr_sigma * delta_s * trace_s
+                    trace_q *= h.decay_q
+                    trace_s *= h.decay_sigma
+                    negligible = (trace_q < h.trace_cutoff) & (trace_s < h.trace_cutoff)
                     trace_q[negligible] = 0.0
                     trace_s[negligible] = 0.0
                 else:
-                    q[s, a] += config.critic_lr * delta
-                    second[s, a] += config.lr_sigma * delta_s
-                # Actor: theta[s] += lr * (Q - psi * variance) * grad log pi(a|s).
-                variance = second[s, a] - q[s, a] ** 2 if indirect else second[s, a]
-                step = config.lr_theta * (q[s, a] - psi * variance)
+                    q[s, a] += h.lr_q * delta
+                    second[s, a] += h.lr_sigma * delta_s
+                # Actor: theta[s] += lr * (Q - psi * variance) * (onehot(a) - pi(.|s)).
+                variance = second[s, a] - q[s, a] ** 2 if h.estimator == INDIRECT else second[s, a]
+                step = h.lr_theta * (q[s, a] - h.psi * variance)
                 pi_s = np.empty(A)
-                softmax_row(theta[s], temperature, pi_s)
+                softmax_row(theta[s], h.temperature, pi_s)
                 theta[s] += step * (np.eye(A)[a] - pi_s)
                 s, a = s2, a2
-                lengths[t, ep] = k
+                curves.episode_lengths[t, ep] = k
                 if done:
                     break
-            steps[t] += lengths[t, ep]
-    return _result(config, model, q_all, second_all, theta_all, outs, steps, time.perf_counter() - started)
+            curves.steps[t] += curves.episode_lengths[t, ep]
+    return _result(config, model, tables, curves, time.perf_counter() - started)
