@@ -39,21 +39,25 @@ def _assert_same(fast: safe_ac.Result, ref: safe_ac.Result) -> None:
         np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
 
 
-@pytest.mark.parametrize("variance", ["direct", "indirect"])
+@pytest.mark.parametrize("variance", ["direct", "indirect", "tamar"])
 @pytest.mark.parametrize("traces", [True, False])
 def test_fast_kernel_matches_reference_step_for_step(variance, traces):
     config = safe_ac.Config(psi=0.1, trials=3, episodes=15, variance=variance, traces=traces, seed=3)
     _assert_same(safe_ac.train(config), safe_ac.train_reference(config))
 
 
-def test_fast_matches_reference_on_a_custom_map_with_a_time_limit():
+@pytest.mark.parametrize("variance", ["direct", "tamar"])
+def test_fast_matches_reference_on_a_custom_map_with_a_time_limit(variance):
     model = build_model(SMALL_MAP, slip_mode="neighbour")
     config = safe_ac.Config(
-        psi=0.05, trials=2, episodes=30, max_steps=7, lr_theta=0.01, temperature=0.5, seed=11
-    )
+        psi=0.05, trials=2, episodes=30, max_steps=7, lr_theta=0.01, temperature=0.5, seed=11, variance=variance,
+        tamar_threshold=5.0,
+    )  # fmt: skip
     fast, ref = safe_ac.train(config, model), safe_ac.train_reference(config, model)
     _assert_same(fast, ref)
     assert fast.episode_lengths.max() == 7  # the time limit truncated some episodes
+    if variance == "tamar":
+        assert (fast.sigma > config.tamar_threshold).any()  # the thresholded penalty acted
 
 
 def test_same_seed_same_numbers_and_chunking_changes_nothing():
@@ -70,9 +74,9 @@ def test_lr_theta_zero_keeps_the_uniform_policy():
     np.testing.assert_array_equal(result.policy, np.full_like(result.policy, 0.25))
 
 
-@pytest.mark.parametrize("variance", ["direct", "indirect"])
+@pytest.mark.parametrize("variance", ["direct", "indirect", "tamar"])
 def test_policy_evaluation_approaches_the_exact_q_and_variance(variance):
-    """lr_theta = 0, lambda = 1: Q -> exact q and sigma (or M - Q^2) -> exact var_q of the uniform policy."""
+    """lr_theta = 0, lambda = 1: Q -> exact q and sigma (M - Q^2, Monte Carlo V) -> exact var_q of the uniform policy."""
     model = build_model(SMALL_MAP)
     gamma = 0.9
     config = safe_ac.Config(

@@ -46,7 +46,7 @@ from safevar.config import arg, check
 from safevar.envs.model import TabularModel, make_model
 from safevar.tabular.sampling import sample_probs, sample_start, sample_step, softmax_row, trial_seeds
 
-VARIANCE_ESTIMATORS = ("direct", "indirect")
+VARIANCE_ESTIMATORS = ("direct", "indirect", "tamar")
 DEFAULT_ENV = "safevar/FourRooms-v0"
 
 
@@ -58,7 +58,9 @@ class Config:
     lr_critic: float | None = arg(
         None, "step size of Q; unset: the paper's 0.05 for psi = 0 and 0.1 for psi > 0"
     )
-    lr_sigma: float = arg(0.02, "step size of the variance critic (or of M for the indirect estimator)")
+    lr_sigma: float = arg(
+        0.02, "step size of the variance estimate: sigma (direct), M (indirect), or J and V (tamar)"
+    )
     lr_theta: float = arg(
         0.001, "step size of the actor; 0 keeps the initial (uniform) policy: policy evaluation"
     )
@@ -71,10 +73,17 @@ class Config:
         1e-12,
         "a pair whose Q and sigma traces are both below this is dropped (0 keeps all; its effect is < 1e-10)",
     )
-    variance: str = arg("direct", "variance estimator: direct (sigma, eq. 1) or indirect (M - Q^2)")
+    variance: str = arg(
+        "direct",
+        "variance estimator: direct (sigma, eq. 1), indirect (M - Q^2, M by TD) or tamar (Monte Carlo J and V, "
+        "penalty max(0, V - tamar_threshold)^2)",
+    )
+    tamar_threshold: float = arg(
+        50.0, "tamar only: the variance b above which the penalty max(0, V - b)^2 acts (DeepRL's 50)"
+    )
     theta_init: float = arg(0.5, "initial actor preference (all equal: a uniform policy)")
     q_init: float = arg(0.5, "initial Q")
-    sigma_init: float = arg(0.0, "initial sigma (or M for the indirect estimator)")
+    sigma_init: float = arg(0.0, "initial sigma (or M for indirect, V for tamar; tamar's J starts at q_init)")
     seed: int = arg(0, "seed of every random draw; each trial gets its own stream from it")
 
     def __post_init__(self) -> None:
@@ -98,6 +107,7 @@ class Config:
         )
         check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
         check(self.trace_cutoff >= 0, f"trace_cutoff must be >= 0, got {self.trace_cutoff}")
+        check(self.tamar_threshold >= 0, f"tamar_threshold must be >= 0, got {self.tamar_threshold}")
 
     @property
     def gamma_bar(self) -> float:
@@ -116,7 +126,9 @@ class Result:
     """What :func:`train` returns; every array has a leading trials axis."""
 
     q: NDArray[np.float64]  # [trials, S, A]
-    sigma: NDArray[np.float64]  # [trials, S, A]: the variance estimate (M - Q^2 for the indirect estimator)
+    sigma: NDArray[
+        np.float64
+    ]  # [trials, S, A]: the variance estimate: sigma, M - Q^2 (indirect) or V (tamar)
     theta: NDArray[np.float64]  # [trials, S, A]
     policy: NDArray[np.float64]  # [trials, S, A]
     returns: NDArray[np.float64]  # [trials, episodes], undiscounted
@@ -142,9 +154,16 @@ def _check_model(model: TabularModel) -> None:
         raise ValueError("the environment needs at least two actions")
 
 
-def _initial_tables(config: Config, model: TabularModel):
+def _initial_tables(config: Config, model: TabularModel) -> Tables:
     shape = (config.trials, model.n_states, model.n_actions)
-    return np.full(shape, config.q_init), np.full(shape, config.sigma_init), np.full(shape, config.theta_init)
+    return Tables(
+        q=np.full(shape, config.q_init),
+        sigma=np.full(shape, config.sigma_init),
+        second_moment=np.full(shape, config.sigma_init),
+        mc_mean=np.full(shape, config.q_init),
+        mc_var=np.full(shape, config.sigma_init),
+        theta=np.full(shape, config.theta_init),
+    )
 
 
 def _outputs(config: Config):
@@ -153,13 +172,16 @@ def _outputs(config: Config):
 
 
 def _result(config: Config, model: TabularModel, tables: Tables, curves: Curves, seconds: float) -> Result:
-    q, second, theta = tables
-    sigma = second - q * q if config.variance == "indirect" else second
+    variance = {
+        "direct": tables.sigma,
+        "indirect": tables.second_moment - tables.q * tables.q,
+        "tamar": tables.mc_var,
+    }[config.variance]
     return Result(
-        q=q,
-        sigma=sigma,
-        theta=theta,
-        policy=policy_from_theta(theta, config.temperature),
+        q=tables.q,
+        sigma=variance,
+        theta=tables.theta,
+        policy=policy_from_theta(tables.theta, config.temperature),
         returns=curves.returns,
         discounted_returns=curves.discounted_returns,
         episode_lengths=curves.episode_lengths,
@@ -198,16 +220,22 @@ class Hyper(NamedTuple):
     decay_sigma: float  # trace decay of the variance critic, gamma_bar
     trace_cutoff: float
     traces: bool
-    estimator: int  # DIRECT or INDIRECT
+    estimator: int  # DIRECT, INDIRECT or TAMAR
+    tamar_threshold: float
     max_steps: int
 
 
 class Tables(NamedTuple):
-    """The learned tables, ``[trials, S, A]`` each; the kernel updates them in place."""
+    """The learned tables, ``[trials, S, A]`` each; the kernel updates them in place.
+
+    Each variance estimator learns its own tables and leaves the others at their initial values.
+    """
 
     q: NDArray[np.float64]
-    # the variance critic's table: sigma (direct) or the second moment M (indirect)
-    second: NDArray[np.float64]
+    sigma: NDArray[np.float64]  # direct: the variance critic of eq. 1
+    second_moment: NDArray[np.float64]  # indirect: M, the TD-learned second moment of the return
+    mc_mean: NDArray[np.float64]  # tamar: J, the Monte Carlo mean of the return
+    mc_var: NDArray[np.float64]  # tamar: V, the Monte Carlo variance of the return
     theta: NDArray[np.float64]
 
 
@@ -224,7 +252,8 @@ class Curves(NamedTuple):
 # The variance estimators as the kernel knows them (numba compares integers; one name per mode).
 DIRECT = 0
 INDIRECT = 1
-_ESTIMATOR_CODES = {"direct": DIRECT, "indirect": INDIRECT}
+TAMAR = 2
+_ESTIMATOR_CODES = {"direct": DIRECT, "indirect": INDIRECT, "tamar": TAMAR}
 
 
 def kernel_model(model: TabularModel) -> KernelModel:
@@ -249,6 +278,7 @@ def hyper(config: Config) -> Hyper:
         trace_cutoff=float(config.trace_cutoff),
         traces=bool(config.traces),
         estimator=_ESTIMATOR_CODES[config.variance],
+        tamar_threshold=float(config.tamar_threshold),
         max_steps=int(config.max_steps),
     )
 
@@ -270,7 +300,7 @@ def train(
     model = make_model(env, **env_kwargs)
     _check_model(model)
     env_arrays, h = kernel_model(model), hyper(config)
-    tables = Tables(*_initial_tables(config, model))
+    tables = _initial_tables(config, model)
     curves = Curves(*_outputs(config), np.zeros(config.trials, np.int64))
     rng = trial_seeds(config.seed, config.trials)
     started = time.perf_counter()
@@ -285,9 +315,13 @@ def train(
 
 @njit(cache=True)
 def _run_trial(t, env, h, tables, curves, rng, first, count):
-    q, second, theta = tables.q[t], tables.second[t], tables.theta[t]
+    q, theta = tables.q[t], tables.theta[t]
+    # The table the TD variance critic learns: sigma (eq. 1) or the second moment M. Tamar's estimator has none
+    # (its TD error is 0, so sigma keeps its initial value) and learns J and V at the end of each episode.
+    critic = tables.second_moment[t] if h.estimator == INDIRECT else tables.sigma[t]
+    mc_mean, mc_var = tables.mc_mean[t], tables.mc_var[t]
     S, A = q.shape
-    q_flat, second_flat = q.reshape(S * A), second.reshape(S * A)  # views of the same tables
+    q_flat, critic_flat = q.reshape(S * A), critic.reshape(S * A)  # views of the same tables
     # pi[s] is kept equal to softmax(theta[s] / temperature): recomputed only when the actor changes theta[s].
     pi = np.empty((S, A))
     for state in range(S):
@@ -296,12 +330,18 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
     trace_s = np.zeros(S * A)
     listed = np.zeros(S * A, np.bool_)
     active = np.empty(S * A, np.int64)  # the pairs with a non-zero trace this episode, in first-visit order
+    tamar = h.estimator == TAMAR
+    path_s = np.empty(h.max_steps if tamar else 0, np.int64)  # tamar: the episode's pairs and rewards
+    path_a = np.empty(h.max_steps if tamar else 0, np.int64)
+    path_r = np.empty(h.max_steps if tamar else 0)
     for ep in range(first, first + count):
         s = sample_start(rng, t, env.start_cum)
         a = sample_probs(rng, t, pi[s])
         ret, disc_ret, discount, n_active, n_frozen, k = 0.0, 0.0, 1.0, 0, 0, 0
         while k < h.max_steps:
             s2, r = sample_step(rng, t, s, a, env.next_state, env.cum_prob, env.reward_mean, env.reward_std)
+            if tamar:
+                path_s[k], path_a[k], path_r[k] = s, a, r
             k += 1
             if env.frozen[s]:
                 n_frozen += 1
@@ -309,15 +349,17 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
             disc_ret += discount * r
             discount *= h.gamma
             done = env.terminal[s2]
-            a2, q_next, second_next = 0, 0.0, 0.0
+            a2, q_next, critic_next = 0, 0.0, 0.0
             if not done:
                 a2 = sample_probs(rng, t, pi[s2])
-                q_next, second_next = q[s2, a2], second[s2, a2]
+                q_next, critic_next = q[s2, a2], critic[s2, a2]
             delta = r + h.gamma * q_next - q[s, a]
-            if h.estimator == INDIRECT:
-                delta_s = r * r + 2.0 * h.gamma * r * q_next + h.gamma * h.gamma * second_next - second[s, a]
+            if h.estimator == DIRECT:
+                delta_s = delta * delta + h.gamma_bar * critic_next - critic[s, a]
+            elif h.estimator == INDIRECT:
+                delta_s = r * r + 2.0 * h.gamma * r * q_next + h.gamma * h.gamma * critic_next - critic[s, a]
             else:
-                delta_s = delta * delta + h.gamma_bar * second_next - second[s, a]
+                delta_s = 0.0
             if h.traces:
                 i = s * A + a
                 if not listed[i]:
@@ -330,7 +372,7 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
                 while j < n_active:
                     idx = active[j]
                     q_flat[idx] += h.lr_q * delta * trace_q[idx]
-                    second_flat[idx] += h.lr_sigma * delta_s * trace_s[idx]
+                    critic_flat[idx] += h.lr_sigma * delta_s * trace_s[idx]
                     trace_q[idx] *= h.decay_q
                     trace_s[idx] *= h.decay_sigma
                     if trace_q[idx] < h.trace_cutoff and trace_s[idx] < h.trace_cutoff:
@@ -344,9 +386,15 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
                         j += 1
             else:
                 q[s, a] += h.lr_q * delta
-                second[s, a] += h.lr_sigma * delta_s
-            variance = second[s, a] - q[s, a] * q[s, a] if h.estimator == INDIRECT else second[s, a]
-            step = h.lr_theta * (q[s, a] - h.psi * variance)
+                critic[s, a] += h.lr_sigma * delta_s
+            # Actor: theta[s] += lr * (Q - psi * penalty) * (onehot(a) - pi(.|s)).
+            if h.estimator == DIRECT:
+                penalty = critic[s, a]
+            elif h.estimator == INDIRECT:
+                penalty = critic[s, a] - q[s, a] * q[s, a]
+            else:
+                penalty = threshold_penalty(mc_var[s, a], h.tamar_threshold)
+            step = h.lr_theta * (q[s, a] - h.psi * penalty)
             for b in range(A):
                 indicator = 1.0 if b == a else 0.0
                 theta[s, b] += step * (indicator - pi[s, b])
@@ -359,11 +407,40 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
             trace_q[idx] = 0.0
             trace_s[idx] = 0.0
             listed[idx] = False
+        if tamar:
+            _monte_carlo_moments(mc_mean, mc_var, path_s, path_a, path_r, k, h.gamma, h.lr_sigma)
         curves.returns[t, ep] = ret
         curves.discounted_returns[t, ep] = disc_ret
         curves.episode_lengths[t, ep] = k
         curves.frozen_steps[t, ep] = n_frozen
         curves.steps[t] += k
+
+
+@njit(cache=True)
+def threshold_penalty(variance, threshold):
+    """Tamar et al.'s penalty ``g(V - b) = max(0, V - b)^2``: zero below the threshold ``b``, quadratic above."""
+    excess = variance - threshold
+    return excess * excess if excess > 0.0 else 0.0
+
+
+@njit(cache=True)
+def _monte_carlo_moments(mc_mean, mc_var, path_s, path_a, path_r, n, gamma, lr):
+    """Every-visit Monte Carlo update of J and V from one episode of ``n`` steps (Tamar et al. 2012, per pair).
+
+    ``G_k = r_k + gamma * G_{k+1}`` (``G_n = 0``: a truncated episode's returns stop at the time limit); then, in the
+    order the pairs were visited, ``V <- V + lr (G_k^2 - J^2 - V)`` and ``J <- J + lr (G_k - J)`` with the ``J``
+    before its own update.
+    """
+    returns = np.empty(n)
+    g = 0.0
+    for k in range(n - 1, -1, -1):
+        g = path_r[k] + gamma * g
+        returns[k] = g
+    for k in range(n):
+        s, a, g = path_s[k], path_a[k], returns[k]
+        mean = mc_mean[s, a]
+        mc_var[s, a] += lr * (g * g - mean * mean - mc_var[s, a])
+        mc_mean[s, a] += lr * (g - mean)
 
 
 @njit(parallel=True, cache=True)
@@ -383,12 +460,18 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
     _check_model(model)
     env_arrays, h = kernel_model(model), hyper(config)
     S, A = model.n_states, model.n_actions
-    tables = Tables(*_initial_tables(config, model))
+    tables = _initial_tables(config, model)
     curves = Curves(*_outputs(config), np.zeros(config.trials, np.int64))
     rng = trial_seeds(config.seed, config.trials)
     started = time.perf_counter()
     for t in range(config.trials):
-        q, second, theta = tables.q[t], tables.second[t], tables.theta[t]
+        q, sigma, second_moment, theta = (
+            tables.q[t],
+            tables.sigma[t],
+            tables.second_moment[t],
+            tables.theta[t],
+        )
+        mc_mean, mc_var = tables.mc_mean[t], tables.mc_var[t]
         probs = np.empty(A)
 
         def act(state: int, theta=theta, probs=probs, t=t) -> int:
@@ -398,6 +481,7 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
         for ep in range(config.episodes):
             trace_q = np.zeros((S, A))
             trace_s = np.zeros((S, A))
+            path = []  # (s, a, r) of every step, for the Monte Carlo estimator
             s = sample_start(rng, t, env_arrays.start_cum)
             a = act(s)
             discount = 1.0
@@ -406,6 +490,7 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                     rng, t, s, a, env_arrays.next_state, env_arrays.cum_prob, env_arrays.reward_mean,
                     env_arrays.reward_std,
                 )  # fmt: skip
+                path.append((s, a, r))
                 curves.frozen_steps[t, ep] += int(model.frozen[s])
                 curves.returns[t, ep] += r
                 curves.discounted_returns[t, ep] += discount * r
@@ -413,20 +498,24 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 done = bool(model.terminal[s2])
                 a2 = 0 if done else act(s2)
                 q_next = 0.0 if done else q[s2, a2]
-                second_next = 0.0 if done else second[s2, a2]
-                # Critics: TD errors of Q and of the variance (or second moment) critic.
+                # Q critic: delta = r + gamma Q(s', a') - Q(s, a); trace decay gamma * lambda.
                 delta = r + h.gamma * q_next - q[s, a]
-                if h.estimator == INDIRECT:
+                if config.variance == "direct":  # eq. 1: reward delta^2, discount gamma_bar
+                    sigma_next = 0.0 if done else sigma[s2, a2]
+                    delta_s, learner = delta * delta + h.gamma_bar * sigma_next - sigma[s, a], sigma
+                elif config.variance == "indirect":  # M(s, a) -> E[(r + gamma G')^2]
+                    m_next = 0.0 if done else second_moment[s2, a2]
                     delta_s = (
-                        r * r + 2.0 * h.gamma * r * q_next + h.gamma * h.gamma * second_next - second[s, a]
+                        r * r + 2.0 * h.gamma * r * q_next + h.gamma * h.gamma * m_next - second_moment[s, a]
                     )
-                else:
-                    delta_s = delta * delta + h.gamma_bar * second_next - second[s, a]
+                    learner = second_moment
+                else:  # tamar: no TD variance critic
+                    delta_s, learner = 0.0, sigma
                 if h.traces:
                     trace_q[s, a] += 1.0
                     trace_s[s, a] += 1.0
                     q += h.lr_q * delta * trace_q
-                    second += h.lr_sigma * delta_s * trace_s
+                    learner += h.lr_sigma * delta_s * trace_s
                     trace_q *= h.decay_q
                     trace_s *= h.decay_sigma
                     negligible = (trace_q < h.trace_cutoff) & (trace_s < h.trace_cutoff)
@@ -434,10 +523,16 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                     trace_s[negligible] = 0.0
                 else:
                     q[s, a] += h.lr_q * delta
-                    second[s, a] += h.lr_sigma * delta_s
-                # Actor: theta[s] += lr * (Q - psi * variance) * (onehot(a) - pi(.|s)).
-                variance = second[s, a] - q[s, a] ** 2 if h.estimator == INDIRECT else second[s, a]
-                step = h.lr_theta * (q[s, a] - h.psi * variance)
+                    learner[s, a] += h.lr_sigma * delta_s
+                # Actor: theta[s] += lr * (Q - psi * penalty) * (onehot(a) - pi(.|s)).
+                if config.variance == "direct":
+                    penalty = sigma[s, a]
+                elif config.variance == "indirect":
+                    penalty = second_moment[s, a] - q[s, a] ** 2
+                else:
+                    excess = max(0.0, mc_var[s, a] - h.tamar_threshold)
+                    penalty = excess * excess  # max(0, V - b)^2
+                step = h.lr_theta * (q[s, a] - h.psi * penalty)
                 pi_s = np.empty(A)
                 softmax_row(theta[s], h.temperature, pi_s)
                 theta[s] += step * (np.eye(A)[a] - pi_s)
@@ -446,4 +541,13 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 if done:
                     break
             curves.steps[t] += curves.episode_lengths[t, ep]
+            if config.variance == "tamar":  # every-visit Monte Carlo J and V, in visiting order
+                g, returns = 0.0, []
+                for _, _, r in reversed(path):
+                    g = r + h.gamma * g
+                    returns.append(g)
+                for (s, a, _), g in zip(path, reversed(returns), strict=True):
+                    mean = mc_mean[s, a]
+                    mc_var[s, a] += h.lr_sigma * (g * g - mean * mean - mc_var[s, a])
+                    mc_mean[s, a] += h.lr_sigma * (g - mean)
     return _result(config, model, tables, curves, time.perf_counter() - started)
