@@ -215,3 +215,74 @@ def test_custom_layout_file_runs(tmp_path):
                "--out", str(out), "--quiet"])  # fmt: skip
     assert rc == 0
     assert np.load(out / "returns.npz")["q"].shape == (3, 2, 12, 4)
+
+
+def _monte_carlo_lambda_returns(model, policy, q, gamma, lam, per_pair, horizon, seed):
+    """``per_pair`` samples of ``G^lambda`` from every live ``(s, a)``, by simulating the model (true q inside)."""
+    rng = np.random.default_rng(seed)
+    live_pairs = np.argwhere(~model.terminal[:, None] & np.ones(model.n_actions, bool))
+    s = np.repeat(live_pairs[:, 0], per_pair)
+    a = np.repeat(live_pairs[:, 1], per_pair)
+    first = (s, a)
+    n = len(s)
+    cum_p, cum_pi = model.P.cumsum(axis=2), policy.cumsum(axis=1)
+    alive = np.ones(n, bool)
+    rewards, q_next = np.zeros((horizon, n)), np.zeros((horizon, n))
+    for t in range(horizon):
+        s2 = np.minimum((rng.random(n)[:, None] > cum_p[s, a]).sum(axis=1), model.n_states - 1)
+        r = model.reward_mean[s, a, s2] + np.sqrt(model.reward_var[s, a, s2]) * rng.standard_normal(n)
+        a2 = np.minimum((rng.random(n)[:, None] > cum_pi[s2]).sum(axis=1), model.n_actions - 1)
+        rewards[t] = np.where(alive, r, 0.0)
+        alive &= ~model.terminal[s2]
+        q_next[t] = np.where(alive, q[s2, a2], 0.0)
+        s, a = s2, a2
+    g = q_next[-1]  # beyond the horizon, bootstrap with the true value: (gamma * lam)^horizon is negligible
+    for t in range(horizon - 1, -1, -1):
+        g = rewards[t] + gamma * ((1 - lam) * q_next[t] + lam * g)
+    return first, g
+
+
+def test_lambda_return_variance_matches_monte_carlo_and_var_q_at_lambda_1():
+    model = build_model(SMALL_MAP)
+    gamma, lam = 0.9, 0.6
+    policy = exact.uniform_policy(model)
+    truth = exact.evaluate(model, policy, gamma)
+    np.testing.assert_allclose(
+        exact.lambda_return_variance(model, policy, gamma, 1.0), truth.var_q, rtol=1e-9
+    )
+    with pytest.raises(ValueError, match=r"lam \(lambda\) must be in \[0, 1\]"):
+        exact.lambda_return_variance(model, policy, gamma, 1.5)
+    sigma = exact.lambda_return_variance(model, policy, gamma, lam)
+    n = 3000
+    (s, a), g = _monte_carlo_lambda_returns(model, policy, truth.q, gamma, lam, n, 80, seed=0)
+    live = ~model.terminal
+    squared = (g - truth.q[s, a]) ** 2  # the mean is the true q, so no degree of freedom is lost
+    empirical, fourth = np.zeros_like(sigma), np.zeros_like(sigma)
+    np.add.at(empirical, (s, a), squared / n)
+    np.add.at(fourth, (s, a), squared**2 / n)
+    standard_error = np.sqrt((fourth - empirical**2) / n)
+    z = (empirical[live] - sigma[live]) / standard_error[live]
+    assert np.abs(z).max() < 4.5, np.abs(z).max()  # 44 pairs; measured max 2.9 on two seeds
+    assert abs(empirical[live].sum() / sigma[live].sum() - 1) < 0.02
+    # and the lambda-return's variance is well below the return's: a test of Var[G] would have failed
+    assert sigma[live].mean() < 0.7 * truth.var_q[live].mean()
+
+
+def test_traced_critics_at_lambda_0p6_approach_the_variance_of_the_lambda_return():
+    """The paper's critics (traces, lambda = 0.6), policy fixed: sigma -> Var[G^lambda], not Var[G]."""
+    model = build_model(SMALL_MAP)
+    gamma, lam = 0.9, 0.6
+    config = safe_ac.Config(
+        gamma=gamma, lam=lam, traces=True, lr_theta=0.0, lr_critic=0.02, lr_sigma=0.01, trials=16, episodes=4000,
+        q_init=0.0, sigma_init=0.0, seed=1,
+    )  # fmt: skip
+    result = safe_ac.train(config, model)
+    policy = exact.uniform_policy(model)
+    truth = exact.evaluate(model, policy, gamma)
+    target = exact.lambda_return_variance(model, policy, gamma, lam)
+    live = ~model.terminal
+    q_mean, sigma_mean = result.q.mean(axis=0)[live], result.sigma.mean(axis=0)[live]
+    assert np.abs(q_mean - truth.q[live]).max() < 0.05 * np.abs(truth.q[live]).max()
+    assert np.abs(sigma_mean - target[live]).max() < 0.08 * target[live].max()  # measured 0.036
+    assert abs(sigma_mean.sum() / target[live].sum() - 1) < 0.06  # measured +2.7%
+    assert sigma_mean.sum() < 0.5 * truth.var_q[live].sum()  # Var[G] is three times larger here

@@ -139,6 +139,48 @@ def start_return(model: TabularModel, policy: NDArray, gamma: float) -> StartRet
     return StartReturn(mean=mean, var=max(second - mean**2, 0.0))
 
 
+def lambda_return_variance(
+    model: TabularModel, policy: NDArray, gamma: float, lam: float
+) -> NDArray[np.float64]:
+    """``Var[G^lambda | s, a]`` ``[S, A]``: the fixed point of the direct variance critic when Q is the true q.
+
+    The lambda-return of SARSA, ``G^lambda_t = R_{t+1} + gamma [(1 - lambda) q(S', A') + lambda G^lambda_{t+1}]``
+    (0 after a terminal state), satisfies ``G^lambda_t - q(S_t, A_t) = sum_k (gamma lambda)^k delta_{t+k}`` with
+    ``delta_t = R_{t+1} + gamma q(S', A') - q(S_t, A_t)``. With the true q the TD errors are martingale differences,
+    so the cross terms vanish and (Sherstan et al. 2018, "Directly estimating the variance of the lambda-return
+    using temporal-difference methods")
+
+        sigma(s, a) = E[delta^2 | s, a] + gamma_bar * sum_s' P(s'|s, a) sum_a' pi(a'|s') sigma(s', a'),
+        gamma_bar = (gamma * lambda)^2,
+
+    the fixed point of ``sigma <- sigma + lr (delta^2 + gamma_bar sigma(S', A') - sigma)``, with or without traces.
+    ``E[delta^2 | s, a] = sum_s' P(s'|s, a) [reward_var + (reward_mean + gamma v(s') - q(s, a))^2
+    + gamma^2 sum_a' pi(a'|s') (q(s', a') - v(s'))^2]``: reward noise, the successor, and the choice of A'. One linear
+    solve over states. With ``lam = 1`` it equals :func:`evaluate`'s ``var_q``; with ``lam < 1`` it is smaller.
+    """
+    if not 0.0 <= lam <= 1.0:
+        raise ValueError(f"lam (lambda) must be in [0, 1], got {lam}")
+    ev = evaluate(model, policy, gamma, visitation=False)
+    policy = np.asarray(policy, dtype=float)
+    live = ~model.terminal
+    P = model.P * live[None, None, :]  # nothing follows a terminal state
+    P[~live] = 0.0
+    action_spread = np.einsum("sa,sa->s", policy, (ev.q - ev.v[:, None]) ** 2) * live  # Var[q(s', A')]
+    target = model.reward_mean + gamma * (ev.v * live)[None, None, :]
+    local = np.einsum(
+        "sat,sat->sa", model.P, model.reward_var + (target - ev.q[:, :, None]) ** 2 + gamma**2 * action_spread
+    )
+    local[~live] = 0.0
+    gamma_bar = (gamma * lam) ** 2
+    P_pi = np.einsum("sa,sat->st", policy, P)
+    sigma_v = _solve(
+        np.eye(model.n_states) - gamma_bar * P_pi, np.einsum("sa,sa->s", policy, local), "variance"
+    )
+    sigma = local + gamma_bar * np.einsum("sat,t->sa", P, sigma_v)
+    sigma[~live] = 0.0
+    return np.maximum(sigma, 0.0)  # round-off only
+
+
 def uniform_policy(model: TabularModel) -> NDArray[np.float64]:
     return np.full((model.n_states, model.n_actions), 1.0 / model.n_actions)
 
