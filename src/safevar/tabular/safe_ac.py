@@ -18,13 +18,49 @@ Choices the paper leaves open, and where this differs from the authors' code (do
   below ``trace_cutoff`` (1e-12) is dropped, which bounds the work per step (a trace of 1e-12 moves Q by less than
   1e-10); ``trace_cutoff=0`` keeps every trace to the end of the episode. ``traces=False``: one-step critics (the 2021
   VPAC variant, which also used lambda = 1 so that ``gamma_bar = gamma^2``).
+- What sigma estimates. With the true Q, the fixed point of eq. 1 (traces or not) is the variance of the
+  lambda-return, ``Var[G^lambda | s, a]`` (:func:`safevar.exact.lambda_return_variance`); only at lambda = 1 is it
+  the variance of the return, ``Var[G | s, a]``. At the paper's lambda = 0.6 it is much smaller: under the uniform
+  policy of the paper's map, summed over the pairs, ``Var[G^0.6]`` is 3.7% of ``Var[G]``. A learned Q adds its own
+  error to ``delta^2``, so sigma comes out above its target. Measured by ``benchmarks/critic_bias.py`` (uniform
+  policy, the paper's step sizes lr_critic 0.05 and lr_sigma 0.02, gamma 0.99, 20 trials x 2000 episodes; sum of
+  the learned sigma over the pairs against the sum of the target):
+
+  ================  ======================  ==================
+  critics           paper's map (104 cells)  small map (12 cells)
+  ================  ======================  ==================
+  traces, lam 0.6   +11% (Q error 12%)       +8% (Q error 0.6%)
+  traces, lam 1     +169% (Q error 11%)      +75% (Q error 5%)
+  one-step, lam 1   -46% (Q error 43%)       +17% (Q error 5%)
+  ================  ======================  ==================
+
+  With traces at lambda = 1 the Q critic makes Monte-Carlo-like, noisy updates and that noise enters ``delta^2``
+  (on the small map the excess falls from +75% to +16% and +3% as lr_critic goes from 0.05 to 0.01 and 0.002); the
+  one-step Q on the paper's map has not converged after 2000 episodes, and sigma, which learns through
+  ``gamma_bar = 0.98``, even less. What to choose: keep the paper's traces with lambda < 1 (0.6) and read sigma as
+  the variance of the lambda-return, a smaller, smoother risk signal; if the penalty must be on ``Var[G]`` itself,
+  use lambda = 1 with one-step critics and enough episodes for Q to converge, or with traces and a small
+  ``lr_critic`` (0.01 or less); avoid traces at lambda = 1 with the paper's step sizes.
 - Each bootstrap is discounted once. The authors' critic targets multiplied it by gamma twice (an effective
   ``gamma^2`` for Q); that defect is not reproduced.
 - Per step: sample ``s', r``; sample ``a'`` from the current policy at ``s'``; update both critics; then the actor at
   ``s`` with the critics' updated ``Q(s, a)`` and ``sigma(s, a)``. The actor uses no baseline (eq. 3 as written).
 - ``variance="indirect"`` replaces sigma by the indirect estimate of Tamar et al. / Prashanth and Ghavamzadeh: a
   second-moment critic ``M(s, a) <- r^2 + 2 gamma r Q(s', a') + gamma^2 M(s', a')`` (same traces, step size
-  ``lr_sigma``) and the variance ``M - Q^2``, which can go negative. ``Result.sigma`` then holds ``M - Q^2``.
+  ``lr_sigma``) and the variance ``M - Q^2``, which can go negative. ``Result.sigma`` then holds ``M - Q^2``. It
+  targets ``Var[G]`` whatever lambda is, so at lambda < 1 the same psi penalises it far more than sigma.
+- ``variance="tamar"``: the Monte Carlo estimator and thresholded penalty of Tamar, Di Castro and Mannor (2012),
+  kept per pair, as in the authors' "Tamar-style" baseline. Q is the same TD critic. At the end of each episode the
+  discounted returns-to-go ``G_k = r_k + gamma G_{k+1}`` of its steps (a truncated episode's returns stop at the time
+  limit) update, for every visit in the order of the visits, ``V(s, a) <- V + lr_sigma (G_k^2 - J^2 - V)`` and
+  ``J(s, a) <- J + lr_sigma (G_k - J)`` (Tamar's two recursions, the ``J`` before its update; J starts at
+  ``q_init``, V at ``sigma_init``). During the episode the actor uses the V of the episodes before it, with the
+  penalty ``g(V) = max(0, V - b)^2``, ``b = tamar_threshold`` (50, as DeepRL): ``theta[s, b'] += lr_theta *
+  (Q(s, a) - psi * max(0, V(s, a) - b)^2) * (1[b' = a] - pi(b'|s))``, the likelihood-ratio gradient with respect to
+  the logits of ``sum_a pi(a|s) (Q(s, a) - psi g(V(s, a)))`` with the tables held fixed, the same form as the
+  direct actor with ``sigma`` replaced by ``g(V)``. It is not Tamar's episodic gradient
+  ``grad J - psi g'(V - b) grad V`` of the start-state moments. ``Result.sigma`` holds V. The penalty is in squared
+  variance units, so psi must be far smaller than for the other estimators (see the README).
 - Each trial has its own random stream (:mod:`safevar.tabular.sampling`) and all trials run in parallel threads of
   one compiled kernel; the same config and seed give the same arrays bit for bit. :func:`train_reference` is the
   same algorithm as plain Python, one step at a time, and the tests hold the fast kernel to it.
@@ -54,7 +90,11 @@ DEFAULT_ENV = "safevar/FourRooms-v0"
 class Config:
     psi: float = arg(0.0, "variance penalty psi >= 0 (0 is the risk-neutral actor-critic)")
     gamma: float = arg(0.99, "discount factor in [0, 1]")
-    lam: float = arg(0.6, "trace decay lambda in [0, 1]; also sets gamma_bar = (gamma * lambda)^2")
+    lam: float = arg(
+        0.6,
+        "trace decay lambda in [0, 1]; also sets gamma_bar = (gamma * lambda)^2, so the direct sigma estimates "
+        "Var[G^lambda], Var[G] only at 1 (at 0.6, 0.037 times it for the uniform policy of the paper's map)",
+    )
     lr_critic: float | None = arg(
         None, "step size of Q; unset: the paper's 0.05 for psi = 0 and 0.1 for psi > 0"
     )
@@ -68,7 +108,12 @@ class Config:
     trials: int = arg(50, "independent trials, run together in one compiled batch")
     episodes: int = arg(2000, "episodes per trial")
     max_steps: int = arg(500, "time limit: an episode is truncated (not terminated) after this many steps")
-    traces: bool = arg(True, "accumulating eligibility traces on both critics (false: one-step critics)")
+    traces: bool = arg(
+        True,
+        "accumulating eligibility traces on both critics (false: one-step critics). With lambda = 1 and the "
+        "paper's step sizes they make sigma 1.75 to 2.7 times too large, and on the paper's map Q diverges once the "
+        "actor learns: for lambda = 1 use one-step critics or lr_critic <= 0.01 (module docstring)",
+    )
     trace_cutoff: float = arg(
         1e-12,
         "a pair whose Q and sigma traces are both below this is dropped (0 keeps all; its effect is < 1e-10)",
@@ -172,11 +217,12 @@ def _outputs(config: Config):
 
 
 def _result(config: Config, model: TabularModel, tables: Tables, curves: Curves, seconds: float) -> Result:
-    variance = {
-        "direct": tables.sigma,
-        "indirect": tables.second_moment - tables.q * tables.q,
-        "tamar": tables.mc_var,
-    }[config.variance]
+    if config.variance == "indirect":
+        variance = tables.second_moment - tables.q * tables.q
+    elif config.variance == "tamar":
+        variance = tables.mc_var
+    else:
+        variance = tables.sigma
     return Result(
         q=tables.q,
         sigma=variance,
