@@ -26,21 +26,24 @@ Choices the paper leaves open, and where this differs from the authors' code (do
   policy, the paper's step sizes lr_critic 0.05 and lr_sigma 0.02, gamma 0.99, 20 trials x 2000 episodes; sum of
   the learned sigma over the pairs against the sum of the target):
 
-  ================  ======================  ==================
-  critics           paper's map (104 cells)  small map (12 cells)
-  ================  ======================  ==================
-  traces, lam 0.6   +11% (Q error 12%)       +8% (Q error 0.6%)
-  traces, lam 1     +169% (Q error 11%)      +75% (Q error 5%)
-  one-step, lam 1   -46% (Q error 43%)       +17% (Q error 5%)
-  ================  ======================  ==================
+  =================  =========================  =====================
+  critics            paper's map (104 cells)    small map (12 cells)
+  =================  =========================  =====================
+  traces, lam 0.6    +11% (Q error 12%)         +8% (Q error 0.6%)
+  traces, lam 1      +169% (Q error 11%)        +75% (Q error 5%)
+  one-step, lam 1    -46% (Q error 43%)         +17% (Q error 5%)
+  =================  =========================  =====================
 
   With traces at lambda = 1 the Q critic makes Monte-Carlo-like, noisy updates and that noise enters ``delta^2``
   (on the small map the excess falls from +75% to +16% and +3% as lr_critic goes from 0.05 to 0.01 and 0.002); the
   one-step Q on the paper's map has not converged after 2000 episodes, and sigma, which learns through
-  ``gamma_bar = 0.98``, even less. What to choose: keep the paper's traces with lambda < 1 (0.6) and read sigma as
-  the variance of the lambda-return, a smaller, smoother risk signal; if the penalty must be on ``Var[G]`` itself,
-  use lambda = 1 with one-step critics and enough episodes for Q to converge, or with traces and a small
-  ``lr_critic`` (0.01 or less); avoid traces at lambda = 1 with the paper's step sizes.
+  ``gamma_bar = 0.98``, even less. Once the actor learns, traces at lambda = 1 with the paper's step sizes make Q
+  diverge on the paper's map (it overflowed in 36 of 50 trials at psi 0 and in all 50 at psi 0.05 and 0.1); with
+  lr_critic 0.01 it stays finite but the agents learn poorly (psi 0: 23.79 / 22.86, mean / across-trial std of the
+  discounted return over the last 100 of 2000 episodes). What to choose: keep the paper's traces with lambda < 1
+  (0.6) and read sigma as the variance of the lambda-return, a smaller, smoother risk signal; if the penalty must be
+  on ``Var[G]`` itself, use lambda = 1 with one-step critics (``traces=False``), given enough episodes for Q to
+  converge. Avoid traces at lambda = 1.
 - Each bootstrap is discounted once. The authors' critic targets multiplied it by gamma twice (an effective
   ``gamma^2`` for Q); that defect is not reproduced.
 - Per step: sample ``s', r``; sample ``a'`` from the current policy at ``s'``; update both critics; then the actor at
@@ -112,7 +115,7 @@ class Config:
         True,
         "accumulating eligibility traces on both critics (false: one-step critics). With lambda = 1 and the "
         "paper's step sizes they make sigma 1.75 to 2.7 times too large, and on the paper's map Q diverges once the "
-        "actor learns: for lambda = 1 use one-step critics or lr_critic <= 0.01 (module docstring)",
+        "actor learns: for lambda = 1 use one-step critics (module docstring)",
     )
     trace_cutoff: float = arg(
         1e-12,
