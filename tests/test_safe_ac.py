@@ -286,3 +286,20 @@ def test_traced_critics_at_lambda_0p6_approach_the_variance_of_the_lambda_return
     assert np.abs(sigma_mean - target[live]).max() < 0.08 * target[live].max()  # measured 0.036
     assert abs(sigma_mean.sum() / target[live].sum() - 1) < 0.06  # measured +2.7%
     assert sigma_mean.sum() < 0.5 * truth.var_q[live].sum()  # Var[G] is three times larger here
+
+
+@pytest.mark.slow
+def test_tamar_penalty_avoids_the_frozen_hallway_and_a_strong_one_avoids_the_goal():
+    """The Tamar-style baseline on the paper's map: psi 1e-5 avoids the frozen cells; psi 1e-4 gives up the goal."""
+    base = safe_ac.Config(trials=20, variance="tamar")
+
+    def frozen_fraction(result):
+        return result.frozen_steps[:, -100:].sum() / result.episode_lengths[:, -100:].sum()
+
+    neutral = safe_ac.train(dataclasses.replace(base, psi=0.0))
+    mild = safe_ac.train(dataclasses.replace(base, psi=1e-5))
+    assert frozen_fraction(mild) < 0.5 * frozen_fraction(neutral)  # measured 0.043 against 0.307
+    assert mild.discounted_returns[:, -100:].mean() > neutral.discounted_returns[:, -100:].mean() - 3.0
+    # a return that never reaches the goal has almost no variance: a strong penalty prefers it
+    strong = safe_ac.train(dataclasses.replace(base, psi=1e-4, trials=4, episodes=1000))
+    assert strong.discounted_returns[:, -100:].mean() < 10.0  # measured 1.1 (20 trials x 2000 episodes)
