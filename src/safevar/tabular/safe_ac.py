@@ -369,6 +369,9 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
     # (its TD error is 0, so sigma keeps its initial value) and learns J and V at the end of each episode.
     critic = tables.second_moment[t] if h.estimator == INDIRECT else tables.sigma[t]
     mc_mean, mc_var = tables.mc_mean[t], tables.mc_var[t]
+    # The model's arrays as locals: read through the tuple inside the loop, each access costs a reference count
+    # (measured: the traced kernel 4% slower).
+    next_state, cum_prob, reward_mean, reward_std, terminal, start_cum, frozen = env
     S, A = q.shape
     q_flat, critic_flat = q.reshape(S * A), critic.reshape(S * A)  # views of the same tables
     # pi[s] is kept equal to softmax(theta[s] / temperature): recomputed only when the actor changes theta[s].
@@ -384,20 +387,20 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
     path_a = np.empty(h.max_steps if tamar else 0, np.int64)
     path_r = np.empty(h.max_steps if tamar else 0)
     for ep in range(first, first + count):
-        s = sample_start(rng, t, env.start_cum)
+        s = sample_start(rng, t, start_cum)
         a = sample_probs(rng, t, pi[s])
         ret, disc_ret, discount, n_active, n_frozen, k = 0.0, 0.0, 1.0, 0, 0, 0
         while k < h.max_steps:
-            s2, r = sample_step(rng, t, s, a, env.next_state, env.cum_prob, env.reward_mean, env.reward_std)
+            s2, r = sample_step(rng, t, s, a, next_state, cum_prob, reward_mean, reward_std)
             if tamar:
                 path_s[k], path_a[k], path_r[k] = s, a, r
             k += 1
-            if env.frozen[s]:
+            if frozen[s]:
                 n_frozen += 1
             ret += r
             disc_ret += discount * r
             discount *= h.gamma
-            done = env.terminal[s2]
+            done = terminal[s2]
             a2, q_next, critic_next = 0, 0.0, 0.0
             if not done:
                 a2 = sample_probs(rng, t, pi[s2])
