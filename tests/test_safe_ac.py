@@ -69,6 +69,12 @@ def test_same_seed_same_numbers_and_chunking_changes_nothing():
     assert not np.array_equal(a.returns, c.returns)
 
 
+def test_threshold_penalty_is_zero_below_the_threshold_and_quadratic_above():
+    assert safe_ac.threshold_penalty(40.0, 50.0) == 0.0
+    assert safe_ac.threshold_penalty(50.0, 50.0) == 0.0
+    assert safe_ac.threshold_penalty(62.0, 50.0) == 144.0
+
+
 def test_lr_theta_zero_keeps_the_uniform_policy():
     result = safe_ac.train(safe_ac.Config(trials=2, episodes=20, lr_theta=0.0))
     np.testing.assert_array_equal(result.policy, np.full_like(result.policy, 0.25))
@@ -182,6 +188,7 @@ def test_other_environments_through_the_model_conversion(tmp_path):
         (["--lam", "-0.2"], "lam (lambda) must be in [0, 1]"),
         (["--trials", "0"], "trials must be >= 1"),
         (["--variance", "fancy"], "variance must be one of"),
+        (["--variance", "tamar", "--tamar-threshold=-1"], "tamar_threshold must be >= 0"),
         (["--env", "Pendulum-v1"], "needs discrete observations and actions"),
         (["--env", "NoSuchEnv-v9"], "unknown environment"),
         (["--layout", "/nonexistent/map.txt"], "no such file"),
