@@ -269,3 +269,13 @@ def test_trial_seeds():
         trial_seeds(3, 10), seeds[:10]
     )  # more trials extend, not reshuffle, the seeds
     assert not np.array_equal(trial_seeds(4, 50), seeds)
+
+
+def test_a_percent_sign_in_a_help_text_is_shown_not_formatted():
+    @dataclasses.dataclass(frozen=True)
+    class Percent:
+        level: float = arg(0.1, "the worst 10% of the returns")
+
+    parser = argparse.ArgumentParser()
+    add_config_arguments(parser, Percent)
+    assert "the worst 10% of the returns (default: 0.1)" in " ".join(parser.format_help().split())

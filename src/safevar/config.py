@@ -86,7 +86,8 @@ def add_config_arguments(
         else:
             kwargs.update(type=_scalar_parser(tp), metavar=getattr(tp, "__name__", "VALUE").upper())
         shown = json.dumps(list(default) if isinstance(default, tuple) else default)
-        group.add_argument(flag_name(field.name), help=f"{help_text} (default: {shown})", **kwargs)
+        text = f"{help_text} (default: {shown})".replace("%", "%%")  # argparse formats help with %
+        group.add_argument(flag_name(field.name), help=text, **kwargs)
 
 
 def config_from_args(
