@@ -9,7 +9,7 @@ import pytest
 
 from safevar import cli, exact
 from safevar.envs import build_model
-from safevar.tabular import safe_oc
+from safevar.tabular import option_model, safe_oc
 
 TABLES = ("theta", "nu", "kappa", "q_u", "q_omega", "sigma")
 CURVES = (
@@ -54,22 +54,12 @@ def test_same_seed_same_arrays_and_rollouts():
 
 
 def _exact_critics(model, pi, beta, mu, gamma, gamma_bar):
-    """Q_U, Q_Omega and the fixed point of the variance critic with the critic's TD error, by linear solves."""
+    """Q_U, Q_Omega, the fixed point of the variance critic with the critic's TD error, and Var[G | s, w, a]."""
     S, W, A = pi.shape
-    aug = safe_oc.option_model(model, beta, mu)
-    ev = exact.evaluate(aug, safe_oc.flat_policy(pi), gamma)
+    ev = exact.evaluate(option_model.option_model(model, beta, mu), option_model.flat_policy(pi), gamma)
     q_u, q_omega = ev.q.reshape(S, W, A), ev.v.reshape(S, W)
-    live = ~model.terminal
-    v = (mu * q_omega).sum(axis=1)
-    u = ((1 - beta) * q_omega + beta * v[:, None]) * live[:, None]  # U(s', w)
-    target = model.reward_mean[:, None, :, :] + gamma * u.T[None, :, None, :]  # [s, w, a, s']
-    local = np.einsum("sat,swat->swa", model.P, model.reward_var[:, None] + (target - q_u[..., None]) ** 2)
-    local[~live] = 0.0
-    P = aug.P * np.repeat(live, W)[None, None, :]
-    P_pi = np.einsum("za,zay->zy", safe_oc.flat_policy(pi), P)
-    sigma_omega = np.linalg.solve(np.eye(S * W) - gamma_bar * P_pi, (pi * local).sum(axis=2).reshape(-1))
-    sigma = local.reshape(S * W, A) + gamma_bar * np.einsum("zay,y->za", P, sigma_omega)
-    return q_u, q_omega, sigma.reshape(S, W, A), ev.var_q.reshape(S, W, A)
+    sigma = option_model.critic_variance(model, q_u, q_omega, pi, beta, mu, gamma, gamma_bar)
+    return q_u, q_omega, sigma, ev.var_q.reshape(S, W, A)
 
 
 @pytest.mark.parametrize("variance_td", ["critic", "sampled"])
@@ -118,7 +108,9 @@ def test_psi0_original_option_critic_is_near_optimal():
     result = safe_oc.train(config, model)
     best = _optimal_start_return(model, config.gamma)
     exact_means = [
-        exact.start_return(safe_oc.option_model(model, b, m), safe_oc.flat_policy(p), config.gamma).mean
+        exact.start_return(
+            option_model.option_model(model, b, m), option_model.flat_policy(p), config.gamma
+        ).mean
         for p, b, m in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
     ]
     assert np.mean(exact_means) > 0.93 * best

@@ -34,7 +34,7 @@ from safevar.experiments.rundir import (
 )
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_ac
-from safevar.tabular.evaluation import sample_rollouts
+from safevar.tabular.rollouts import sample_rollouts
 
 PAPER_PSIS = (0.0, 0.05, 0.1)
 TEST_EPISODES = 100

@@ -39,7 +39,8 @@ from safevar.experiments.rundir import (
     staged_run,
 )
 from safevar.io import save_figure, write_json, write_npz
-from safevar.tabular import safe_oc
+from safevar.tabular import option_model, safe_oc
+from safevar.tabular.rollouts import Rollouts
 
 PAPER_PSIS = (0.0, 0.01)
 TEST_EPISODES = 100
@@ -164,14 +165,14 @@ def run_sweep(
     return summary
 
 
-def summarise(result: safe_oc.Result, rollouts: safe_oc.Rollouts) -> dict:
+def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
     """One summary.json entry: the fields of safe-ac's (last 100 training episodes, test-phase frozen fraction,
     exact start return of each trial's final options averaged over trials) plus the option statistics."""
     config = result.config
-    # The options induce a flat policy pi(a|s, w) on the MDP over z = (s, w) of safe_oc.option_model (transitions
+    # The options induce a flat policy pi(a|s, w) on the MDP over z = (s, w) of option_model.option_model (transitions
     # include each option's termination and the policy over options' choice), which is Markov in z: exact.
     option_models = (
-        (safe_oc.option_model(result.model, beta, mu), safe_oc.flat_policy(pi))
+        (option_model.option_model(result.model, beta, mu), option_model.flat_policy(pi))
         for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
     )
     return {

@@ -73,6 +73,7 @@ from numpy.typing import NDArray
 
 from safevar.config import arg, check
 from safevar.envs.model import TabularModel, make_model
+from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
 from safevar.tabular.sampling import (
     sample_probs,
     sample_start,
@@ -85,7 +86,6 @@ from safevar.tabular.sampling import (
 DEFAULT_ENV = "safevar/FourRooms-v0"
 POLICIES_OVER_OPTIONS = ("softmax-kappa", "softmax-q", "egreedy-q")
 VARIANCE_TDS = ("critic", "sampled")
-TEST_STREAM = 11  # the random-stream family of test rollouts, apart from training's (stream 0)
 
 
 @dataclass(frozen=True)
@@ -139,6 +139,7 @@ class Config:
             len(psi) in (1, self.options),
             f"psi must be one number or one value per option ({self.options}), got {len(psi)} values",
         )
+        check(all(np.isfinite(p) for p in psi), f"psi must be finite, got {self.psi}")
         check(all(p >= 0 for p in psi), f"psi must be >= 0, got {self.psi}")
         check(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         check(0.0 <= self.lam <= 1.0, f"lam (lambda) must be in [0, 1], got {self.lam}")
@@ -584,150 +585,16 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Exact evaluation through the flat policy over (s, w)
-
-
-def option_model(model: TabularModel, termination: NDArray, option_policy: NDArray) -> TabularModel:
-    """The MDP over the augmented state ``z = s * W + w`` that fixed options induce.
-
-    ``P((s', w') | (s, w), a) = P(s'|s, a) [(1 - beta(s', w)) 1[w' = w] + beta(s', w) mu(w'|s')]``, the same
-    rewards, ``start(s, w) = start(s) mu(w|s)``. With the flat policy ``pi(a|s, w)`` (:func:`flat_policy`) its exact
-    values are ``Q_U`` (action values), ``Q_Omega`` (state values) and the return variances ``sigma``, so
-    :mod:`safevar.exact` evaluates the options exactly. This chain is Markov in ``z`` for any tabular options.
-    """
-    S, W = termination.shape
-    switch = np.einsum("tw,tv->twv", termination, option_policy)  # [S', W, W']
-    switch += (1.0 - termination)[:, :, None] * np.eye(W)[None]
-    P = np.einsum("sat,twv->swatv", model.P, switch).reshape(S * W, model.n_actions, S * W)
-    widen = lambda x: np.broadcast_to(x[:, None, :, :, None], (S, W, *x.shape[1:], W)).reshape(P.shape)  # noqa: E731
-    start = (model.start[:, None] * option_policy).reshape(-1)
-    return TabularModel(
-        P=P,
-        reward_mean=np.ascontiguousarray(widen(model.reward_mean)),
-        reward_var=np.ascontiguousarray(widen(model.reward_var)),
-        terminal=np.repeat(model.terminal, W),
-        start=start / start.sum(),
-        frozen=np.repeat(model.frozen, W),
-        name=f"{model.name} x {W} options",
-    )
-
-
-def flat_policy(intra_policy: NDArray) -> NDArray[np.float64]:
-    """``pi(a|s, w)`` ``[S, W, A]`` as a policy ``[S * W, A]`` on :func:`option_model`'s states."""
-    S, W, A = intra_policy.shape
-    return np.ascontiguousarray(intra_policy.reshape(S * W, A))
-
-
-# ---------------------------------------------------------------------------------------------------------------
 # Test phase
 
 
-@dataclass(frozen=True, eq=False)
-class Rollouts:
-    """Test-phase trajectories of each trial's final options (the policies as learned, sampled, no learning)."""
-
-    option_visits: NDArray[
-        np.int64
-    ]  # [trials, S, W]: steps that started in each state with each option active
-    returns: NDArray[np.float64]  # [trials, episodes]
-    discounted_returns: NDArray[np.float64]  # [trials, episodes]
-    lengths: NDArray[np.int64]  # [trials, episodes]
-    option_switches: NDArray[np.int64]  # [trials, episodes]
-    trajectory_states: NDArray[
-        np.int64
-    ]  # [trials, max_steps + 1]: one trajectory per trial, -1 after its end
-    trajectory_options: NDArray[
-        np.int64
-    ]  # [trials, max_steps + 1]: the option active in each of those states
-    frozen: NDArray[np.bool_]  # [S]
-
-    @property
-    def visits(self) -> NDArray[np.int64]:
-        """``[trials, S]``: steps that started in each state."""
-        return self.option_visits.sum(axis=2)
-
-    @property
-    def frozen_visit_fraction(self) -> NDArray[np.float64]:
-        """Per trial: the fraction of steps that started in a frozen cell."""
-        return self.visits[:, self.frozen].sum(axis=1) / np.maximum(self.visits.sum(axis=1), 1)
-
-    @property
-    def option_frozen_fraction(self) -> NDArray[np.float64]:
-        """``[trials, W]``: of the steps each option ran, the fraction that started in a frozen cell."""
-        return self.option_visits[:, self.frozen].sum(axis=1) / np.maximum(self.option_visits.sum(axis=1), 1)
-
-
 def sample_rollouts(result: Result, episodes: int = 100, *, trajectory_start: int | None = 0) -> Rollouts:
-    """``episodes`` test trajectories per trial from the start distribution, plus one recorded trajectory per trial.
+    """``episodes`` test trajectories per trial of the final options, plus one recorded trajectory per trial.
 
-    The recorded trajectory (for Fig. 5) begins in ``trajectory_start`` (default state 0, the top-left corner of
-    Four Rooms, from where the shortest way to the goal crosses the frozen hallway), or in a start-distribution
-    state when it is None. The draws come from the test stream of ``config.seed``, apart from training's.
+    :func:`safevar.tabular.rollouts.sample_option_rollouts` with the result's options, seed, gamma and time limit.
     """
-    config, model = result.config, result.model
-    if episodes < 1:
-        raise ValueError(f"test episodes must be >= 1, got {episodes}")
-    if trajectory_start is not None and not (
-        0 <= trajectory_start < model.n_states and not model.terminal[trajectory_start]
-    ):
-        raise ValueError(
-            f"trajectory_start must be a non-terminal state in [0, {model.n_states}), got {trajectory_start}"
-        )
-    sp = model.sparse()
-    T, L = config.trials, config.max_steps + 1
-    visits = np.zeros((T, model.n_states, config.options), np.int64)
-    returns, discounted = np.zeros((T, episodes)), np.zeros((T, episodes))
-    lengths, switches = np.zeros((T, episodes), np.int64), np.zeros((T, episodes), np.int64)
-    states, options = np.full((T, L), -1, np.int64), np.full((T, L), -1, np.int64)
-    rng = trial_seeds(config.seed, T, stream=TEST_STREAM)
-    _rollout_kernel(
-        sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum,
-        result.intra_policy, result.termination, result.option_policy, rng, episodes, config.max_steps,
-        float(config.gamma), -1 if trajectory_start is None else int(trajectory_start),
-        visits, returns, discounted, lengths, switches, states, options,
+    config = result.config
+    return sample_option_rollouts(
+        result.model, result.intra_policy, result.termination, result.option_policy, episodes, seed=config.seed,
+        gamma=config.gamma, max_steps=config.max_steps, trajectory_start=trajectory_start,
     )  # fmt: skip
-    return Rollouts(visits, returns, discounted, lengths, switches, states, options, model.frozen.copy())
-
-
-@njit(parallel=True, cache=True)
-def _rollout_kernel(
-    next_state, cum_prob, r_mean, r_std, terminal, start_cum, pi, beta, mu, rng, episodes, max_steps, gamma,
-    trajectory_start, visits, returns, discounted, lengths, switches, states, options,
-):  # fmt: skip
-    for t in prange(pi.shape[0]):
-        for ep in range(
-            episodes + 1
-        ):  # the last one is the recorded trajectory, not counted in the statistics
-            record = ep == episodes
-            s = sample_start(rng, t, start_cum)
-            if record and trajectory_start >= 0:
-                s = trajectory_start
-            w = sample_probs(rng, t, mu[t, s])
-            ret, disc, discount, k, n_switch = 0.0, 0.0, 1.0, 0, 0
-            if record:
-                states[t, 0], options[t, 0] = s, w
-            while k < max_steps:
-                a = sample_probs(rng, t, pi[t, s, w])
-                s2, r = sample_step(rng, t, s, a, next_state, cum_prob, r_mean, r_std)
-                if not record:
-                    visits[t, s, w] += 1
-                ret += r
-                disc += discount * r
-                discount *= gamma
-                k += 1
-                s = s2
-                if terminal[s]:
-                    if record:
-                        states[t, k], options[t, k] = s, w
-                    break
-                if uniform(rng, t) < beta[t, s, w]:
-                    w2 = sample_probs(rng, t, mu[t, s])
-                    n_switch += int(w2 != w)
-                    w = w2
-                if record:
-                    states[t, k], options[t, k] = s, w
-            if not record:
-                returns[t, ep] = ret
-                discounted[t, ep] = disc
-                lengths[t, ep] = k
-                switches[t, ep] = n_switch
