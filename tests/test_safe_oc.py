@@ -11,7 +11,7 @@ from safevar import cli, exact
 from safevar.envs import build_model
 from safevar.tabular import option_model, safe_oc
 
-TABLES = ("theta", "nu", "kappa", "q_u", "q_omega", "sigma")
+TABLES = ("theta", "nu", "kappa", "q_u", "q_omega", "sigma", "q_u_weight", "q_omega_weight", "sigma_weight")
 CURVES = (
     "returns",
     "discounted_returns",
@@ -29,6 +29,9 @@ SMALL = "\n".join(["wwwwww", "w f Gw", "w  f w", "wwwwww"])
     [
         {},
         {"psi": (0.0, 0.05, 0.0, 0.1), "variance_td": "sampled", "deliberation_cost": 0.02},
+        {"psi": 0.05, "critic_bias": "keep"},
+        {"psi": 0.05, "critic_bias": "unbiased-steps", "variance_td": "sampled"},
+        {"psi": 0.05, "critic_bias": "unbiased-steps"},
         {"policy_over_options": "egreedy-q", "psi": 0.05, "baseline": False},
         {"policy_over_options": "softmax-q", "option_temperature": 0.1, "psi": 0.02},
     ],
@@ -144,6 +147,45 @@ def test_psi_positive_visits_frozen_less_at_comparable_return(four_rooms_runs):
 
 
 @pytest.mark.slow
+def test_safe_options_do_not_linger_next_to_the_goal(four_rooms_runs):
+    # With constant critic steps (critic_bias="keep") this run gives 12.8 times psi = 0's test visits next to the
+    # goal and a discounted return 2.7 below psi = 0's: the first visits' delta ~ 50 is the critics' initial zero.
+    neutral, neutral_test = four_rooms_runs[0.0]
+    safe, safe_test = four_rooms_runs[0.01]
+    model = safe.model
+    goal = np.flatnonzero(model.terminal)[0]
+    near = (np.abs(model.cells - model.cells[goal]).sum(axis=1) <= 2) & ~model.terminal
+    ratio = safe_test.visits.sum(axis=0)[near] / np.maximum(neutral_test.visits.sum(axis=0)[near], 1)
+    assert ratio.max() < 1.5
+    gap = safe.discounted_returns[:, -100:].mean() - neutral.discounted_returns[:, -100:].mean()
+    assert gap > -1.0
+
+
+def test_unbiased_step_forgets_the_initial_value():
+    # x += (lr / o_n) (y - x) gives the recency-weighted average of the targets, whatever x started at.
+    lr, targets = 0.25, [3.0, -1.0, 2.0, 5.0]
+    for start in (0.0, 100.0):
+        x, weight = start, 0.0
+        for y in targets:
+            step, weight = safe_oc.unbiased_step(lr, weight)
+            x += step * (y - x)
+        w = lr * (1 - lr) ** np.arange(len(targets))[::-1]
+        assert x == pytest.approx(float(w @ targets / w.sum()))
+        assert weight == pytest.approx(1 - (1 - lr) ** len(targets))
+    assert safe_oc.unbiased_step(0.0, 0.0) == (0.0, 0.0)
+
+
+def test_keep_is_constant_steps():
+    config = safe_oc.Config(trials=2, episodes=5, seed=1, critic_bias="keep", psi=0.01)
+    result = safe_oc.train(config)
+    np.testing.assert_array_equal(
+        result.q_u_weight, 0.0
+    )  # no counts kept: the original Option-Critic's updates
+    unbiased = safe_oc.train(dataclasses.replace(config, critic_bias="unbiased-steps"))
+    assert unbiased.q_u_weight.max() > 0 and not np.array_equal(unbiased.q_u, result.q_u)
+
+
+@pytest.mark.slow
 def test_per_option_psi_changes_only_the_penalised_options(four_rooms_runs):
     _, neutral_test = four_rooms_runs[0.0]
     _, mixed_test = four_rooms_runs[(0.0, 0.0, 0.1, 0.1)]
@@ -159,6 +201,10 @@ def test_per_option_psi_changes_only_the_penalised_options(four_rooms_runs):
         ["--psi", "-1"],
         ["--psi", "0,0.1"],
         ["--psi", "abc"],
+        ["--psi", "inf"],
+        ["--psi", "nan"],
+        ["--psi", "0,0,inf,0"],
+        ["--critic-bias", "none"],
         ["--options", "0"],
         ["--lr-intra", "-0.5"],
         ["--temperature", "0"],
@@ -178,6 +224,12 @@ def test_every_config_error_is_one_line(flags, tmp_path, capsys):
     assert rc == 2
     assert err.count("\n") == 1 and err.startswith("safevar: error:"), err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("psi", [float("inf"), float("nan"), (0.0, float("inf"), 0.0, 0.0)])
+def test_psi_must_be_finite(psi):
+    with pytest.raises(ValueError, match="psi must be finite"):
+        safe_oc.Config(psi=psi)
 
 
 def test_cli_writes_the_run_directory(tmp_path, capsys):

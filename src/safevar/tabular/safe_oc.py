@@ -19,6 +19,26 @@ Critics (one step, updated every transition ``s, w, a -> r, s'``):
   2018, lambda = 1). Both fixed points are checked against linear solves in the tests. The default was chosen
   because the sampled error also charges, early in learning, the gap between tried and untried actions' values
   as "variance", and with psi > 0 the agent then learns to avoid the well-explored states near the goal.
+- Initial bias (``critic_bias``). All tables start at zero while the goal pays 50, so with constant steps the first
+  visits of a pair next to the goal have ``delta`` of about 50 that is the critics' own initial zero, not variance:
+  after one visit ``sigma = lr_sigma * 50^2 = 125`` and ``Q_U = lr_critic * 50 = 12.5``. With ``psi > 0`` the
+  intra-option step of that first visit is ``-psi (sigma - sigma_Omega) < 0`` (``Q_U - Q_Omega`` is 0 then), so the
+  action that reached the goal is dropped and never re-estimated. Measured (``benchmarks/safe_oc_diagnosis.py``,
+  ``critic_bias="keep"``): at the end of 2000 episodes, in 55% of the (trial, option) pairs the goal action of the
+  cell below the goal was taken once only (52% above; 18-20% with psi = 0), the options there dither (exact
+  ``Var[G]`` 47 against 0.8 for the options learned with the default) and the policy-weighted learned ``sigma`` is
+  68, its largest entry 210. The default, ``unbiased-steps``, steps every critic entry by ``lr / o_n`` with
+  ``o_n = 1 - (1 - lr)^n`` after ``n`` updates (Sutton and Barto's unbiased constant-step trick,
+  :func:`unbiased_step`): each entry is the recency-weighted average of its own targets, with weights
+  ``lr (1 - lr)^(n - k) / o_n``, and no weight on its initial value; the variance critic takes no sample on a
+  pair's first visit (``Q_U(s, w, a)`` holds no target yet, so that ``delta`` is the initial value). The fixed
+  points are those of constant steps (``o_n -> 1``), for any map and any initial tables; only the transient goes.
+  The alternatives fail by measurement (``safevar reproduce oc``): ``keep`` leaves the hot spot (8 times psi = 0's
+  test visits below the goal, discounted return 37.9 against 41.0); ``correct-variance`` (constant steps, the
+  variance critic's TD error from ``Q / o_n``) keeps psi = 0 bit for bit but still lets the safe options linger at
+  the left doorway (6.6 times) and visit the frozen cells more (0.127); not measured, by the argument above: a
+  warm-up or ``1/n`` steps for ``sigma`` alone leave ``Q_U``'s own bias in ``delta`` (``1/n`` would also keep the
+  first large samples' weight for good, where constant steps forget them).
 - ``V(s) = sum_w mu(w|s) Q_Omega(s, w)`` with the learned policy over options (``softmax-kappa``, the paper's eq. 7),
   and ``V(s) = max_w Q_Omega(s, w)`` with the original Option-Critic's ``softmax-q`` / ``egreedy-q`` (as its code).
 
@@ -48,11 +68,11 @@ the freshly updated ``Q_U(s, w, a)``, ``sigma(s, w, a)`` and ``Q_Omega(s, w)`` (
 state ends the bootstrap; the time limit (``max_steps``) truncates: its last target still bootstraps from ``s'``.
 
 Defaults: the Option-Critic tabular four-rooms settings where they work here (4 options, gamma 0.99, lr_term 0.25,
-all tables start at zero, 100 trials), and these changes, chosen by small sweeps (40 trials each) so that psi = 0
+all tables start at zero, 100 trials), the unbiased critic steps above, and these changes, chosen by small sweeps (40 trials each) so that psi = 0
 learns the task and the paper's effect shows in a run of seconds: lr_critic 0.25 instead of 0.5, lr_intra 0.1
 instead of 0.25 and temperature 0.1 instead of 0.01 (with the frozen cells' N(0, 8^2) rewards, lr 0.5 and
-temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.05 (0.1 avoids the frozen
-cells more but makes the safe options dither next to the goal), lr_kappa 0.05 and
+temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.05 (chosen with constant
+steps: 0.1 avoided the frozen cells more but made the safe options dither next to the goal), lr_kappa 0.05 and
 option_temperature 1 for the policy over options, 2000 episodes (at 500, psi = 0 still takes ~65 steps an
 episode; at 2000, ~31), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales the
 penalty past the goal's value: measured here, the agent then rarely reaches the goal).
@@ -65,6 +85,7 @@ algorithm in plain Python; the tests hold the kernel to it step for step.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,6 +107,7 @@ from safevar.tabular.sampling import (
 DEFAULT_ENV = "safevar/FourRooms-v0"
 POLICIES_OVER_OPTIONS = ("softmax-kappa", "softmax-q", "egreedy-q")
 VARIANCE_TDS = ("critic", "sampled")
+CRITIC_BIASES = ("keep", "correct-variance", "unbiased-steps")
 
 
 @dataclass(frozen=True)
@@ -121,6 +143,13 @@ class Config:
         "critic",
         "TD error in the variance target: critic (r + gamma U - Q_U) or sampled (r + gamma Q_U(s', w', a') - Q_U)",
     )
+    critic_bias: str = arg(
+        "unbiased-steps",
+        "how the critics treat their initial zeros: unbiased-steps (each entry steps lr / o_n, o_n = 1 - (1 - lr)^n: "
+        "it averages its own targets only; no variance sample before Q_U(s, w, a) has a target), correct-variance "
+        "(constant steps; only the variance critic's TD error uses Q / o_n), keep (constant steps: the original "
+        "Option-Critic)",
+    )
     baseline: bool = arg(
         True, "subtract Q_Omega(s, w) - psi_w sigma_Omega(s, w) in the intra-option gradient"
     )
@@ -153,6 +182,10 @@ class Config:
         check(
             self.variance_td in VARIANCE_TDS,
             f"variance_td must be one of {', '.join(VARIANCE_TDS)}, got {self.variance_td!r}",
+        )
+        check(
+            self.critic_bias in CRITIC_BIASES,
+            f"critic_bias must be one of {', '.join(CRITIC_BIASES)}, got {self.critic_bias!r}",
         )
         check(self.option_temperature > 0, f"option_temperature must be > 0, got {self.option_temperature}")
         check(0.0 <= self.epsilon <= 1.0, f"epsilon must be in [0, 1], got {self.epsilon}")
@@ -190,6 +223,11 @@ class Result:
     q_u: NDArray[np.float64]  # [trials, S, W, A]
     q_omega: NDArray[np.float64]  # [trials, S, W]
     sigma: NDArray[np.float64]  # [trials, S, W, A] variance of the return given (s, w, a)
+    # [trials, S, W, A] / [S, W] / [S, W, A]: o_n = 1 - (1 - lr)^n, the total weight of the n targets in each critic
+    # entry (the rest, (1 - lr)^n, is the initial zero's)
+    q_u_weight: NDArray[np.float64]
+    q_omega_weight: NDArray[np.float64]
+    sigma_weight: NDArray[np.float64]
     intra_policy: NDArray[np.float64]  # [trials, S, W, A] pi(a|s, w)
     termination: NDArray[np.float64]  # [trials, S, W] beta(s, w)
     option_policy: NDArray[np.float64]  # [trials, S, W] mu(w|s)
@@ -252,6 +290,26 @@ def state_value(mode, mu_s, q_omega_s):
 
 
 @njit(cache=True)
+def debiased(x, weight):
+    """``x / o_n``: an average of targets that started at zero, with the initial zero's weight removed (as Adam's
+    bias correction); ``x`` itself while it holds no target (``o_n = 0``)."""
+    return x / weight if weight > 0.0 else x
+
+
+@njit(cache=True)
+def unbiased_step(lr, weight):
+    """Sutton and Barto's unbiased constant step (exercise 2.7): ``(lr / o_n, o_n)``, ``o_n = o + lr (1 - o)``.
+
+    ``x += (lr / o_n) (y - x)`` makes ``x`` the average of its targets with weights ``lr (1 - lr)^(n - k)``,
+    normalised by ``o_n = 1 - (1 - lr)^n``, and no weight on its initial value; the first step is 1 and the step tends
+    to ``lr``. ``weight = o_{n-1}`` starts at 0. With ``lr = 0`` it returns ``(0, 0)``.
+    """
+    new = weight + lr * (1.0 - weight)
+    step = lr / new if new > 0.0 else 0.0
+    return step, new
+
+
+@njit(cache=True)
 def weighted_sum(p, x):
     total = 0.0
     for i in range(p.shape[0]):
@@ -295,6 +353,9 @@ def _tables(config: Config, model: TabularModel):
         "q_u": np.zeros((T, S, W, A)),
         "q_omega": np.zeros((T, S, W)),
         "sigma": np.zeros((T, S, W, A)),
+        "q_u_weight": np.zeros((T, S, W, A)),
+        "q_omega_weight": np.zeros((T, S, W)),
+        "sigma_weight": np.zeros((T, S, W, A)),
     }
 
 
@@ -322,7 +383,7 @@ def _scalars(config: Config) -> tuple:
     return (
         config.mode, float(config.gamma), float(config.gamma_bar), float(config.lr_critic), float(config.lr_sigma),
         float(config.lr_intra), float(config.lr_term), float(config.lr_kappa), float(config.temperature),
-        float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled", bool(config.baseline),
+        float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled", CRITIC_BIASES.index(config.critic_bias), bool(config.baseline),
         float(config.deliberation_cost),
     )  # fmt: skip
 
@@ -333,11 +394,14 @@ def train(
     *,
     progress: bool = False,
     chunk_episodes: int = 50,
+    on_chunk: Callable[[int, Result], None] | None = None,
     **env_kwargs,
 ) -> Result:
     """Run ``config.trials`` trials of Safe Option-Critic together; ``env`` is a Gymnasium id or a model.
 
-    The episodes run in chunks (for the progress bar); chunking does not change any number.
+    The episodes run in chunks (for the progress bar); chunking does not change any number. ``on_chunk``, if given,
+    is called after each chunk with the number of episodes done and a snapshot :class:`Result` (copies of the
+    tables; the curves are filled up to that episode), e.g. to follow the critics over training.
     """
     from tqdm.auto import tqdm
 
@@ -360,6 +424,11 @@ def train(
             *tables.values(), rng, first, count, config.max_steps, psi, *_scalars(config), *outs.values(), steps,
         )  # fmt: skip
         bar.update(count)
+        if on_chunk is not None:
+            snapshot = {name: table.copy() for name, table in tables.items()}
+            curves = {name: curve.copy() for name, curve in outs.items()}
+            seconds = time.perf_counter() - started
+            on_chunk(first + count, _result(config, model, snapshot, curves, steps.copy(), seconds))
     bar.close()
     return _result(config, model, tables, outs, steps, time.perf_counter() - started)
 
@@ -371,9 +440,9 @@ def _psi_text(psi: float | tuple[float, ...]) -> str:
 @njit(cache=True)
 def _run_trial(
     t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
-    theta, nu, kappa, q_u, q_omega, sigma, rng, first, count, max_steps, psi,
-    mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
-    sampled_td, baseline, xi,
+    theta, nu, kappa, q_u, q_omega, sigma, q_u_weight, q_omega_weight, sigma_weight, rng, first, count, max_steps,
+    psi, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
+    sampled_td, critic_bias, baseline, xi,
     returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
 ):  # fmt: skip
     S, W, A = q_u.shape
@@ -387,6 +456,7 @@ def _run_trial(
             beta[s, w] = sigmoid(nu[s, w])
         option_row(mode, kappa[s], q_omega[s], option_temperature, epsilon, mu[s])
     sigma_omega2 = np.empty(W)
+    q_hat2 = np.empty(W)
     for ep in range(first, first + count):
         s = sample_start(rng, t, start_cum)
         w = sample_probs(rng, t, mu[s])
@@ -422,11 +492,35 @@ def _run_trial(
             delta_omega = target - q_omega[s, w]
             delta_u = target - q_u[s, w, a]
             delta = r + gamma * q_next - q_u[s, w, a] if sampled_td else delta_u
+            informed = True
+            if critic_bias == 1:  # the variance critic's TD error from the bias-corrected critics
+                informed = q_u_weight[s, w, a] > 0.0 or lr_c == 0.0  # Q_U(s, w, a) holds a target already
+                q_hat = debiased(q_u[s, w, a], q_u_weight[s, w, a])
+                if sampled_td:
+                    delta = r + gamma * debiased(q_next, q_u_weight[s2, w2, a2]) - q_hat
+                else:
+                    u_hat = 0.0
+                    if not done:
+                        for o in range(W):
+                            q_hat2[o] = debiased(q_omega[s2, o], q_omega_weight[s2, o])
+                        u_hat = (1.0 - b2) * q_hat2[w] + b2 * state_value(mode, mu[s2], q_hat2)
+                    delta = r + gamma * u_hat - q_hat
             delta_sigma = delta * delta + gamma_bar * u_sigma - sigma[s, w, a]
             td_sum += abs(delta_u)
-            q_omega[s, w] += lr_c * delta_omega
-            q_u[s, w, a] += lr_c * delta_u
-            sigma[s, w, a] += lr_s * delta_sigma
+            step_omega, step_u, step_sigma = lr_c, lr_c, (lr_s if informed else 0.0)
+            if critic_bias == 2:  # every critic steps lr / o_n; no variance sample before Q_U has a target
+                informed = q_u_weight[s, w, a] > 0.0 or lr_c == 0.0
+                step_omega, q_omega_weight[s, w] = unbiased_step(lr_c, q_omega_weight[s, w])
+                step_u, q_u_weight[s, w, a] = unbiased_step(lr_c, q_u_weight[s, w, a])
+                step_sigma = 0.0
+                if informed:
+                    step_sigma, sigma_weight[s, w, a] = unbiased_step(lr_s, sigma_weight[s, w, a])
+            elif critic_bias == 1:
+                q_omega_weight[s, w] += lr_c * (1.0 - q_omega_weight[s, w])
+                q_u_weight[s, w, a] += lr_c * (1.0 - q_u_weight[s, w, a])
+            q_omega[s, w] += step_omega * delta_omega
+            q_u[s, w, a] += step_u * delta_u
+            sigma[s, w, a] += step_sigma * delta_sigma
             if mode != 0:
                 option_row(mode, kappa[s], q_omega[s], option_temperature, epsilon, mu[s])
             # Intra-option policy (eq. 5).
@@ -470,17 +564,17 @@ def _run_trial(
 @njit(parallel=True, cache=True)
 def _train_kernel(
     next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
-    theta, nu, kappa, q_u, q_omega, sigma, rng, first, count, max_steps, psi,
-    mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
-    sampled_td, baseline, xi,
+    theta, nu, kappa, q_u, q_omega, sigma, q_u_weight, q_omega_weight, sigma_weight, rng, first, count, max_steps,
+    psi, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
+    sampled_td, critic_bias, baseline, xi,
     returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
 ):  # fmt: skip
     for t in prange(theta.shape[0]):
         _run_trial(
             t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
-            theta[t], nu[t], kappa[t], q_u[t], q_omega[t], sigma[t], rng, first, count, max_steps, psi,
-            mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature,
-            epsilon, sampled_td, baseline, xi,
+            theta[t], nu[t], kappa[t], q_u[t], q_omega[t], sigma[t], q_u_weight[t], q_omega_weight[t],
+            sigma_weight[t], rng, first, count, max_steps, psi, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term,
+            lr_kappa, temperature, option_temperature, epsilon, sampled_td, critic_bias, baseline, xi,
             returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
         )  # fmt: skip
 
@@ -505,6 +599,8 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
     for t in range(config.trials):
         theta, nu, kappa = tables["theta"][t], tables["nu"][t], tables["kappa"][t]
         q_u, q_omega, sigma = tables["q_u"][t], tables["q_omega"][t], tables["sigma"][t]
+        weight_u, weight_omega = tables["q_u_weight"][t], tables["q_omega_weight"][t]
+        weight_sigma = tables["sigma_weight"][t]
 
         def pi(state: int, option: int, theta=theta) -> np.ndarray:
             out = np.empty(A)
@@ -553,11 +649,40 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 delta_omega = target - q_omega[s, w]
                 delta_u = target - q_u[s, w, a]
                 delta = r + gamma * q_next - q_u[s, w, a] if config.variance_td == "sampled" else delta_u
+                informed = True
+                if config.critic_bias == "correct-variance":
+                    # The same TD error from the critics with their initial zeros' weight removed.
+                    informed = weight_u[s, w, a] > 0 or config.lr_critic == 0
+                    q_hat = debiased(q_u[s, w, a], weight_u[s, w, a])
+                    if config.variance_td == "sampled":
+                        delta = r + gamma * debiased(q_next, weight_u[s2, w2, a2]) - q_hat
+                    else:
+                        u_hat = 0.0
+                        if not done:
+                            q_hat2 = np.array(
+                                [debiased(q_omega[s2, o], weight_omega[s2, o]) for o in range(W)]
+                            )
+                            u_hat = (1.0 - b2) * q_hat2[w] + b2 * state_value(mode, mu(s2), q_hat2)
+                        delta = r + gamma * u_hat - q_hat
                 delta_sigma = delta * delta + config.gamma_bar * u_sigma - sigma[s, w, a]
                 outs["abs_td_errors"][t, ep] += abs(delta_u)
-                q_omega[s, w] += config.lr_critic * delta_omega
-                q_u[s, w, a] += config.lr_critic * delta_u
-                sigma[s, w, a] += config.lr_sigma * delta_sigma
+                step_omega, step_u = config.lr_critic, config.lr_critic
+                step_sigma = config.lr_sigma if informed else 0.0
+                if config.critic_bias == "unbiased-steps":
+                    informed = weight_u[s, w, a] > 0 or config.lr_critic == 0
+                    step_omega, weight_omega[s, w] = unbiased_step(config.lr_critic, weight_omega[s, w])
+                    step_u, weight_u[s, w, a] = unbiased_step(config.lr_critic, weight_u[s, w, a])
+                    step_sigma = 0.0
+                    if informed:
+                        step_sigma, weight_sigma[s, w, a] = unbiased_step(
+                            config.lr_sigma, weight_sigma[s, w, a]
+                        )
+                elif config.critic_bias == "correct-variance":
+                    weight_omega[s, w] += config.lr_critic * (1.0 - weight_omega[s, w])
+                    weight_u[s, w, a] += config.lr_critic * (1.0 - weight_u[s, w, a])
+                q_omega[s, w] += step_omega * delta_omega
+                q_u[s, w, a] += step_u * delta_u
+                sigma[s, w, a] += step_sigma * delta_sigma
                 # Intra-option policy (eq. 5): logits step along (Q_U - psi sigma) [- baseline] * grad log pi.
                 if config.lr_intra > 0:
                     critic = q_u[s, w, a] - psi[w] * sigma[s, w, a]
