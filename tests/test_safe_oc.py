@@ -30,6 +30,7 @@ SMALL = "\n".join(["wwwwww", "w f Gw", "w  f w", "wwwwww"])
         {},
         {"psi": (0.0, 0.05, 0.0, 0.1), "variance_td": "sampled", "deliberation_cost": 0.02},
         {"psi": 0.05, "critic_bias": "keep"},
+        {"psi": 0.05, "critic_bias": "unbiased-values"},
         {"psi": 0.05, "critic_bias": "correct-variance", "variance_td": "sampled"},
         {"psi": 0.05, "critic_bias": "correct-variance", "policy_over_options": "softmax-q"},
         {"policy_over_options": "egreedy-q", "psi": 0.05, "baseline": False},

@@ -36,9 +36,14 @@ Critics (one step, updated every transition ``s, w, a -> r, s'``):
   The alternatives fail by measurement (``safevar reproduce oc``): ``keep`` leaves the hot spot (8 times psi = 0's
   test visits below the goal, discounted return 37.9 against 41.0); ``correct-variance`` (constant steps, the
   variance critic's TD error from ``Q / o_n``) keeps psi = 0 bit for bit but still lets the safe options linger at
-  the left doorway (6.6 times) and visit the frozen cells more (0.127); not measured, by the argument above: a
-  warm-up or ``1/n`` steps for ``sigma`` alone leave ``Q_U``'s own bias in ``delta`` (``1/n`` would also keep the
-  first large samples' weight for good, where constant steps forget them).
+  the left doorway (6.6 times) and visit the frozen cells more (0.127); ``unbiased-values`` (unbiased steps for
+  ``Q_U`` and ``Q_Omega`` only, ``sigma`` keeps its constant step from zero) has no hot spot next to the goal
+  either (largest ratio 1.69) but learns the frozen cells' variance later and visits them more (0.127). Not
+  measured, by the argument above: a warm-up or ``1/n`` steps for ``sigma`` alone leave ``Q_U``'s own bias in
+  ``delta`` (and ``1/n`` keeps the first large samples' weight for good, where constant steps forget them). Not
+  fixed: a penalised option can stay where its values were never learned (the top-left corner in 16 of 100 trials
+  at psi 0.01, 2 of 100 at psi 0): before the value front arrives, ``U`` is steep there, slips between cells of
+  very different ``U`` are real variance of the current critic's target, and the penalty keeps the option away.
 - ``V(s) = sum_w mu(w|s) Q_Omega(s, w)`` with the learned policy over options (``softmax-kappa``, the paper's eq. 7),
   and ``V(s) = max_w Q_Omega(s, w)`` with the original Option-Critic's ``softmax-q`` / ``egreedy-q`` (as its code).
 
@@ -68,14 +73,14 @@ the freshly updated ``Q_U(s, w, a)``, ``sigma(s, w, a)`` and ``Q_Omega(s, w)`` (
 state ends the bootstrap; the time limit (``max_steps``) truncates: its last target still bootstraps from ``s'``.
 
 Defaults: the Option-Critic tabular four-rooms settings where they work here (4 options, gamma 0.99, lr_term 0.25,
-all tables start at zero, 100 trials), the unbiased critic steps above, and these changes, chosen by small sweeps (40 trials each) so that psi = 0
-learns the task and the paper's effect shows in a run of seconds: lr_critic 0.25 instead of 0.5, lr_intra 0.1
-instead of 0.25 and temperature 0.1 instead of 0.01 (with the frozen cells' N(0, 8^2) rewards, lr 0.5 and
-temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.05 (chosen with constant
-steps: 0.1 avoided the frozen cells more but made the safe options dither next to the goal), lr_kappa 0.05 and
-option_temperature 1 for the policy over options, 2000 episodes (at 500, psi = 0 still takes ~65 steps an
-episode; at 2000, ~31), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales the
-penalty past the goal's value: measured here, the agent then rarely reaches the goal).
+all tables start at zero, 100 trials), the unbiased critic steps above, and these changes, chosen by small sweeps
+(40 trials each) so that psi = 0 learns the task and the paper's effect shows in a run of seconds: lr_critic 0.25
+instead of 0.5, lr_intra 0.1 instead of 0.25 and temperature 0.1 instead of 0.01 (with the frozen cells' N(0, 8^2)
+rewards, lr 0.5 and temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.05
+(chosen with constant steps: 0.1 avoided the frozen cells more but made the safe options dither next to the goal),
+lr_kappa 0.05 and option_temperature 1 for the policy over options, 2000 episodes (at 500, psi = 0 still takes ~65
+steps an episode; at 2000, 29-31), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales
+the penalty past the goal's value: measured here, the agent then rarely reaches the goal).
 
 Each trial has its own random stream (:mod:`safevar.tabular.sampling`); all trials run as parallel threads of one
 compiled kernel and the same config and seed give the same arrays bit for bit. :func:`train_reference` is the same
@@ -107,7 +112,7 @@ from safevar.tabular.sampling import (
 DEFAULT_ENV = "safevar/FourRooms-v0"
 POLICIES_OVER_OPTIONS = ("softmax-kappa", "softmax-q", "egreedy-q")
 VARIANCE_TDS = ("critic", "sampled")
-CRITIC_BIASES = ("keep", "correct-variance", "unbiased-steps")
+CRITIC_BIASES = ("keep", "correct-variance", "unbiased-steps", "unbiased-values")
 
 
 @dataclass(frozen=True)
@@ -147,8 +152,8 @@ class Config:
         "unbiased-steps",
         "how the critics treat their initial zeros: unbiased-steps (each entry steps lr / o_n, o_n = 1 - (1 - lr)^n: "
         "it averages its own targets only; no variance sample before Q_U(s, w, a) has a target), correct-variance "
-        "(constant steps; only the variance critic's TD error uses Q / o_n), keep (constant steps: the original "
-        "Option-Critic)",
+        "(constant steps; only the variance critic's TD error uses Q / o_n), unbiased-values (Q_U and Q_Omega only), "
+        "keep (constant steps: the original Option-Critic)",
     )
     baseline: bool = arg(
         True, "subtract Q_Omega(s, w) - psi_w sigma_Omega(s, w) in the intra-option gradient"
@@ -383,8 +388,8 @@ def _scalars(config: Config) -> tuple:
     return (
         config.mode, float(config.gamma), float(config.gamma_bar), float(config.lr_critic), float(config.lr_sigma),
         float(config.lr_intra), float(config.lr_term), float(config.lr_kappa), float(config.temperature),
-        float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled", CRITIC_BIASES.index(config.critic_bias), bool(config.baseline),
-        float(config.deliberation_cost),
+        float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled",
+        CRITIC_BIASES.index(config.critic_bias), bool(config.baseline), float(config.deliberation_cost),
     )  # fmt: skip
 
 
@@ -508,12 +513,16 @@ def _run_trial(
             delta_sigma = delta * delta + gamma_bar * u_sigma - sigma[s, w, a]
             td_sum += abs(delta_u)
             step_omega, step_u, step_sigma = lr_c, lr_c, (lr_s if informed else 0.0)
-            if critic_bias == 2:  # every critic steps lr / o_n; no variance sample before Q_U has a target
+            if (
+                critic_bias >= 2
+            ):  # the value critics step lr / o_n; no variance sample before Q_U has a target
                 informed = q_u_weight[s, w, a] > 0.0 or lr_c == 0.0
                 step_omega, q_omega_weight[s, w] = unbiased_step(lr_c, q_omega_weight[s, w])
                 step_u, q_u_weight[s, w, a] = unbiased_step(lr_c, q_u_weight[s, w, a])
                 step_sigma = 0.0
-                if informed:
+                if informed and critic_bias == 3:  # unbiased-values: sigma keeps its constant step
+                    step_sigma = lr_s
+                elif informed:  # unbiased-steps: sigma too
                     step_sigma, sigma_weight[s, w, a] = unbiased_step(lr_s, sigma_weight[s, w, a])
             elif critic_bias == 1:
                 q_omega_weight[s, w] += lr_c * (1.0 - q_omega_weight[s, w])
@@ -668,12 +677,14 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 outs["abs_td_errors"][t, ep] += abs(delta_u)
                 step_omega, step_u = config.lr_critic, config.lr_critic
                 step_sigma = config.lr_sigma if informed else 0.0
-                if config.critic_bias == "unbiased-steps":
+                if config.critic_bias in ("unbiased-steps", "unbiased-values"):
                     informed = weight_u[s, w, a] > 0 or config.lr_critic == 0
                     step_omega, weight_omega[s, w] = unbiased_step(config.lr_critic, weight_omega[s, w])
                     step_u, weight_u[s, w, a] = unbiased_step(config.lr_critic, weight_u[s, w, a])
                     step_sigma = 0.0
-                    if informed:
+                    if informed and config.critic_bias == "unbiased-values":
+                        step_sigma = config.lr_sigma
+                    elif informed:
                         step_sigma, weight_sigma[s, w, a] = unbiased_step(
                             config.lr_sigma, weight_sigma[s, w, a]
                         )
