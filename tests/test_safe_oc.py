@@ -9,9 +9,9 @@ import pytest
 
 from safevar import cli, exact
 from safevar.envs import build_model
-from safevar.tabular import safe_oc
+from safevar.tabular import option_model, safe_oc
 
-TABLES = ("theta", "nu", "kappa", "q_u", "q_omega", "sigma")
+TABLES = ("theta", "nu", "kappa", "q_u", "q_omega", "sigma", "q_u_weight", "q_omega_weight", "sigma_weight")
 CURVES = (
     "returns",
     "discounted_returns",
@@ -29,6 +29,10 @@ SMALL = "\n".join(["wwwwww", "w f Gw", "w  f w", "wwwwww"])
     [
         {},
         {"psi": (0.0, 0.05, 0.0, 0.1), "variance_td": "sampled", "deliberation_cost": 0.02},
+        {"psi": 0.05, "critic_bias": "keep"},
+        {"psi": 0.05, "critic_bias": "unbiased-values"},
+        {"psi": 0.05, "critic_bias": "correct-variance", "variance_td": "sampled"},
+        {"psi": 0.05, "critic_bias": "correct-variance", "policy_over_options": "softmax-q"},
         {"policy_over_options": "egreedy-q", "psi": 0.05, "baseline": False},
         {"policy_over_options": "softmax-q", "option_temperature": 0.1, "psi": 0.02},
     ],
@@ -54,22 +58,12 @@ def test_same_seed_same_arrays_and_rollouts():
 
 
 def _exact_critics(model, pi, beta, mu, gamma, gamma_bar):
-    """Q_U, Q_Omega and the fixed point of the variance critic with the critic's TD error, by linear solves."""
+    """Q_U, Q_Omega, the fixed point of the variance critic with the critic's TD error, and Var[G | s, w, a]."""
     S, W, A = pi.shape
-    aug = safe_oc.option_model(model, beta, mu)
-    ev = exact.evaluate(aug, safe_oc.flat_policy(pi), gamma)
+    ev = exact.evaluate(option_model.option_model(model, beta, mu), option_model.flat_policy(pi), gamma)
     q_u, q_omega = ev.q.reshape(S, W, A), ev.v.reshape(S, W)
-    live = ~model.terminal
-    v = (mu * q_omega).sum(axis=1)
-    u = ((1 - beta) * q_omega + beta * v[:, None]) * live[:, None]  # U(s', w)
-    target = model.reward_mean[:, None, :, :] + gamma * u.T[None, :, None, :]  # [s, w, a, s']
-    local = np.einsum("sat,swat->swa", model.P, model.reward_var[:, None] + (target - q_u[..., None]) ** 2)
-    local[~live] = 0.0
-    P = aug.P * np.repeat(live, W)[None, None, :]
-    P_pi = np.einsum("za,zay->zy", safe_oc.flat_policy(pi), P)
-    sigma_omega = np.linalg.solve(np.eye(S * W) - gamma_bar * P_pi, (pi * local).sum(axis=2).reshape(-1))
-    sigma = local.reshape(S * W, A) + gamma_bar * np.einsum("zay,y->za", P, sigma_omega)
-    return q_u, q_omega, sigma.reshape(S, W, A), ev.var_q.reshape(S, W, A)
+    sigma = option_model.critic_variance(model, q_u, q_omega, pi, beta, mu, gamma, gamma_bar)
+    return q_u, q_omega, sigma, ev.var_q.reshape(S, W, A)
 
 
 @pytest.mark.parametrize("variance_td", ["critic", "sampled"])
@@ -118,7 +112,9 @@ def test_psi0_original_option_critic_is_near_optimal():
     result = safe_oc.train(config, model)
     best = _optimal_start_return(model, config.gamma)
     exact_means = [
-        exact.start_return(safe_oc.option_model(model, b, m), safe_oc.flat_policy(p), config.gamma).mean
+        exact.start_return(
+            option_model.option_model(model, b, m), option_model.flat_policy(p), config.gamma
+        ).mean
         for p, b, m in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
     ]
     assert np.mean(exact_means) > 0.93 * best
@@ -152,6 +148,45 @@ def test_psi_positive_visits_frozen_less_at_comparable_return(four_rooms_runs):
 
 
 @pytest.mark.slow
+def test_safe_options_do_not_linger_next_to_the_goal(four_rooms_runs):
+    # With constant critic steps (critic_bias="keep") this run gives 12.8 times psi = 0's test visits next to the
+    # goal and a discounted return 2.7 below psi = 0's: the first visits' delta ~ 50 is the critics' initial zero.
+    neutral, neutral_test = four_rooms_runs[0.0]
+    safe, safe_test = four_rooms_runs[0.01]
+    model = safe.model
+    goal = np.flatnonzero(model.terminal)[0]
+    near = (np.abs(model.cells - model.cells[goal]).sum(axis=1) <= 2) & ~model.terminal
+    ratio = safe_test.visits.sum(axis=0)[near] / np.maximum(neutral_test.visits.sum(axis=0)[near], 1)
+    assert ratio.max() < 1.5
+    gap = safe.discounted_returns[:, -100:].mean() - neutral.discounted_returns[:, -100:].mean()
+    assert gap > -1.0
+
+
+def test_unbiased_step_forgets_the_initial_value():
+    # x += (lr / o_n) (y - x) gives the recency-weighted average of the targets, whatever x started at.
+    lr, targets = 0.25, [3.0, -1.0, 2.0, 5.0]
+    for start in (0.0, 100.0):
+        x, weight = start, 0.0
+        for y in targets:
+            step, weight = safe_oc.unbiased_step(lr, weight)
+            x += step * (y - x)
+        w = lr * (1 - lr) ** np.arange(len(targets))[::-1]
+        assert x == pytest.approx(float(w @ targets / w.sum()))
+        assert weight == pytest.approx(1 - (1 - lr) ** len(targets))
+    assert safe_oc.unbiased_step(0.0, 0.0) == (0.0, 0.0)
+
+
+def test_keep_is_constant_steps():
+    config = safe_oc.Config(trials=2, episodes=5, seed=1, critic_bias="keep", psi=0.01)
+    result = safe_oc.train(config)
+    np.testing.assert_array_equal(
+        result.q_u_weight, 0.0
+    )  # no counts kept: the original Option-Critic's updates
+    unbiased = safe_oc.train(dataclasses.replace(config, critic_bias="unbiased-steps"))
+    assert unbiased.q_u_weight.max() > 0 and not np.array_equal(unbiased.q_u, result.q_u)
+
+
+@pytest.mark.slow
 def test_per_option_psi_changes_only_the_penalised_options(four_rooms_runs):
     _, neutral_test = four_rooms_runs[0.0]
     _, mixed_test = four_rooms_runs[(0.0, 0.0, 0.1, 0.1)]
@@ -167,6 +202,10 @@ def test_per_option_psi_changes_only_the_penalised_options(four_rooms_runs):
         ["--psi", "-1"],
         ["--psi", "0,0.1"],
         ["--psi", "abc"],
+        ["--psi", "inf"],
+        ["--psi", "nan"],
+        ["--psi", "0,0,inf,0"],
+        ["--critic-bias", "none"],
         ["--options", "0"],
         ["--lr-intra", "-0.5"],
         ["--temperature", "0"],
@@ -186,6 +225,12 @@ def test_every_config_error_is_one_line(flags, tmp_path, capsys):
     assert rc == 2
     assert err.count("\n") == 1 and err.startswith("safevar: error:"), err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("psi", [float("inf"), float("nan"), (0.0, float("inf"), 0.0, 0.0)])
+def test_psi_must_be_finite(psi):
+    with pytest.raises(ValueError, match="psi must be finite"):
+        safe_oc.Config(psi=psi)
 
 
 def test_cli_writes_the_run_directory(tmp_path, capsys):

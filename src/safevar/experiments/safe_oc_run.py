@@ -41,7 +41,8 @@ from safevar.experiments.rundir import (
     staged_run,
 )
 from safevar.io import save_figure, write_json, write_npz
-from safevar.tabular import safe_oc
+from safevar.tabular import option_model, safe_oc
+from safevar.tabular.rollouts import Rollouts
 
 PAPER_PSIS = (0.0, 0.01)
 TEST_EPISODES = 100
@@ -158,12 +159,12 @@ def run_job(job: JobSpec, config: safe_oc.Config, workdir: Path, progress: Any) 
     return arrays, {}
 
 
-def load_point(point: Point, model: TabularModel) -> tuple[safe_oc.Result, safe_oc.Rollouts]:
+def load_point(point: Point, model: TabularModel) -> tuple[safe_oc.Result, Rollouts]:
     """The ``(Result, Rollouts)`` of a finished point, rebuilt from its job's arrays."""
     arrays = point.arrays[0]
     result = unpack(safe_oc.Result, arrays, "result.", config=point.config, seed=point.config.seed,
                     seconds=float(arrays["seconds"]), model=model)  # fmt: skip
-    return result, unpack(safe_oc.Rollouts, arrays, "rollouts.")
+    return result, unpack(Rollouts, arrays, "rollouts.")
 
 
 def write_outputs(
@@ -244,14 +245,14 @@ ALGORITHM = Algorithm(
 )
 
 
-def summarise(result: safe_oc.Result, rollouts: safe_oc.Rollouts) -> dict:
+def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
     """One summary.json entry: the fields of safe-ac's (last 100 training episodes, test-phase frozen fraction,
     exact start return of each trial's final options averaged over trials) plus the option statistics."""
     config = result.config
-    # The options induce a flat policy pi(a|s, w) on the MDP over z = (s, w) of safe_oc.option_model (transitions
+    # The options induce a flat policy pi(a|s, w) on the MDP over z = (s, w) of option_model.option_model (transitions
     # include each option's termination and the policy over options' choice), which is Markov in z: exact.
     option_models = (
-        (safe_oc.option_model(result.model, beta, mu), safe_oc.flat_policy(pi))
+        (option_model.option_model(result.model, beta, mu), option_model.flat_policy(pi))
         for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
     )
     return {
