@@ -125,7 +125,8 @@ def learning_summary(returns: np.ndarray, discounted_returns: np.ndarray) -> dic
 
 
 def exact_summary(models_and_policies, gamma: float) -> dict:
-    """Exact mean and std of the start-state return of each trial's final policy, averaged over trials.
+    """Exact mean and std of the start-state return of each trial's final policy, averaged over trials, and the
+    per-trial figures (``*_per_trial``, lists).
 
     A trial whose figure is infinite (gamma = 1 and a policy that may never terminate) counts as NaN.
     """
@@ -138,4 +139,9 @@ def exact_summary(models_and_policies, gamma: float) -> dict:
         except ValueError:
             means.append(float("nan"))
             stds.append(float("nan"))
-    return {"exact_start_return_mean": float(np.mean(means)), "exact_start_return_std": float(np.mean(stds))}
+    return {
+        "exact_start_return_mean": float(np.mean(means)),
+        "exact_start_return_std": float(np.mean(stds)),
+        "exact_start_return_mean_per_trial": means,
+        "exact_start_return_std_per_trial": stds,
+    }

@@ -7,6 +7,8 @@ Files in ``DIR/``:
 - ``summary.json``: ``{"runs": [...]}``, one entry per psi (fields in :func:`summarise`).
 - ``learning_curves.png`` (Fig. 1a), ``policy_<psi>.png`` for psi = 0 and the largest psi (Fig. 1b, 1c),
   ``visitation_<psi>.png`` for every psi.
+- ``frontier.png``: the exact risk frontier with every trial's final policy as a point, per psi
+  (:mod:`safevar.experiments.frontier_report`, which also adds ``frontier_distance`` to each summary entry).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from safevar.analysis.metrics import window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel
+from safevar.experiments.frontier_report import add_frontier
 from safevar.experiments.rundir import (
     add_env_arguments,
     config_record,
@@ -117,6 +120,7 @@ def run_sweep(
             policy=np.stack([r.policy for r, _ in results]),
             test_visits=np.stack([ro.visits for _, ro in results]),
         )
+        add_frontier(stage, model, configs[0].gamma, runs, [psi_label(c.psi) for c in configs])
         summary = {"algorithm": "safe-ac", "env": env, "runs": runs}
         write_json(stage / "summary.json", summary)
         draw_figures(stage, model, results)

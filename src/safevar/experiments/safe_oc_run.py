@@ -13,7 +13,8 @@ Files in ``DIR/``:
 - ``summary.json``: ``{"runs": [...]}``, one entry per psi (fields in :func:`summarise`).
 - ``fig2_visitation.png`` (test-phase visit counts, one heatmap per psi), ``fig4_learning_curves.png`` (return and
   sum of |TD errors| per episode), ``fig5_trajectories.png`` (one sampled trajectory per psi coloured by option),
-  ``terminations_<psi>.png`` (beta of each option on the map, trial 0).
+  ``terminations_<psi>.png`` (beta of each option on the map, trial 0), ``frontier.png`` (the exact risk frontier
+  of the MDP with every trial's final options as a point; :mod:`safevar.experiments.frontier_report`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from safevar.analysis.metrics import window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs import ENV_ID
 from safevar.envs.model import TabularModel, make_model
+from safevar.experiments.frontier_report import add_frontier
 from safevar.experiments.rundir import (
     add_env_arguments,
     config_record,
@@ -158,6 +160,7 @@ def run_sweep(
             test_trajectory_states=np.stack([ro.trajectory_states for _, ro in results]),
             test_trajectory_options=np.stack([ro.trajectory_options for _, ro in results]),
         )
+        add_frontier(stage, model, configs[0].gamma, runs, [psi_label(c.psi) for c in configs])
         summary = {"algorithm": "safe-oc", "env": env, "runs": runs}
         write_json(stage / "summary.json", summary)
         draw_figures(stage, model, results)

@@ -1,0 +1,56 @@
+"""How far each trial's final policy is from the exact risk frontier: ``summary.json`` fields and ``frontier.png``.
+
+The runners of ``train safe-ac`` and ``train safe-oc`` call :func:`add_frontier` once, with the per-trial exact
+start returns that :func:`safevar.experiments.rundir.exact_summary` recorded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from safevar import exact
+from safevar.envs.model import TabularModel
+from safevar.io import save_figure
+
+MEANS, STDS = "exact_start_return_mean_per_trial", "exact_start_return_std_per_trial"
+
+
+def frontier_fields(front: exact.Frontier, means: Sequence[float], stds: Sequence[float]) -> dict:
+    """``frontier_distance``: the mean over trials of ``frontier_mean_at(std) - mean`` of each final policy (the
+    mean return lost at the same spread); ``frontier_mean_at_std``: the frontier's best mean at the trials' mean std.
+    """
+    means, stds = np.asarray(means, dtype=float), np.asarray(stds, dtype=float)
+    distance = exact.frontier_distance(front, means, stds)
+    return {
+        "frontier_distance": float(np.mean(distance)),
+        "frontier_mean_at_std": float(exact.frontier_mean_at(front, float(np.mean(stds)))),
+    }
+
+
+def add_frontier(
+    out: Path, model: TabularModel, gamma: float, runs: list[dict], labels: Sequence[str]
+) -> None:
+    """Add :func:`frontier_fields` to every run of ``runs`` (in place) and draw ``out/frontier.png``.
+
+    ``model`` is the environment's own model (a Safe OC run's options are compared with the frontier of the MDP
+    they act in). With ``gamma = 1`` there is no frontier (:func:`safevar.exact.frontier`): the fields are None.
+    """
+    if gamma >= 1.0:
+        for run in runs:
+            run.update(frontier_distance=None, frontier_mean_at_std=None)
+        return
+    front = exact.frontier(model, gamma)
+    points = {}
+    for run, label in zip(runs, labels, strict=True):
+        run.update(frontier_fields(front, run[MEANS], run[STDS]))
+        points[label] = list(zip(run[MEANS], run[STDS], strict=True))
+    import matplotlib.pyplot as plt
+
+    from safevar.analysis.frontier_plots import frontier_axes
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    frontier_axes(front, points, ax=ax, title=f"Exact risk frontier, {model.name} (gamma {gamma:g})")
+    save_figure(fig, out / "frontier.png")
