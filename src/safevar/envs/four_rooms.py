@@ -30,6 +30,33 @@ FOUR_ROOMS_FROZEN = "\n".join(
     ]
 )
 
+# Two more maps with a frozen shortcut and a safe detour, for the frontier's presets (README, "The exact risk
+# frontier"). ``bridge``: two rooms joined by a frozen five-cell bridge through a thick wall, and by an open
+# corridor along the bottom (the detour is six steps longer); every free cell is a start. ``ledge``: a corridor
+# whose direct row is frozen (eight cells) with a safe row above it (two steps longer); one start cell, ``S``.
+BRIDGE = "\n".join(
+    [
+        "wwwwwwwwwwwww",
+        "w    www    w",
+        "w   fffff  Gw",
+        "w    www    w",
+        "w    www    w",
+        "w           w",
+        "wwwwwwwwwwwww",
+    ]
+)
+LEDGE = "\n".join(
+    [
+        "wwwwwwwwwwww",
+        "w          w",
+        "w          w",
+        "wSffffffffGw",
+        "wwwwwwwwwwww",
+    ]
+)
+# Maps by name: ``layout=`` (and ``--layout``) accepts these names as well as an ASCII map.
+MAPS = {"four-rooms": FOUR_ROOMS_FROZEN, "bridge": BRIDGE, "ledge": LEDGE}
+
 UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])
 ACTION_NAMES = ("up", "down", "left", "right")
@@ -50,10 +77,11 @@ def parse_layout(layout: str) -> dict:
     """Parse an ASCII map; every defect raises ``ValueError`` naming the row and column (both from 0).
 
     ``w``/``#`` wall, ``f``/``F`` frozen, ``G`` goal (exactly one), ``S`` start cells (optional; default every free
-    non-goal cell), space or ``.`` free.
+    non-goal cell), space or ``.`` free. A name of :data:`MAPS` (``"bridge"``) stands for its map.
     """
     if not isinstance(layout, str):
         raise ValueError(f"layout must be a string, got {type(layout).__name__}")
+    layout = resolve_layout(layout)
     rows = layout.strip("\n").split("\n")
     rows = [r.rstrip("\r") for r in rows]
     if not rows or not rows[0]:
@@ -114,6 +142,15 @@ def parse_layout(layout: str) -> dict:
         "frozen": frozen,
         "grid": grid,
     }
+
+
+def resolve_layout(layout: str) -> str:
+    """The ASCII map of ``layout``: a name of :data:`MAPS`, or a map (several rows) returned as it is."""
+    if layout in MAPS:
+        return MAPS[layout]
+    if layout.strip() and "\n" not in layout.strip("\n"):  # one row cannot be a walled-in map: a name
+        raise ValueError(f"unknown map {layout!r}; known maps: {', '.join(MAPS)} (or give an ASCII map)")
+    return layout
 
 
 def build_model(

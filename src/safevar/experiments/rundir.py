@@ -18,6 +18,7 @@ import numpy as np
 from safevar import __version__, exact
 from safevar.analysis.metrics import across_trial_std, window_mean
 from safevar.envs import ENV_ID
+from safevar.envs.four_rooms import MAPS
 from safevar.envs.model import TabularModel, make_model
 
 
@@ -57,7 +58,9 @@ def add_env_arguments(parser: argparse.ArgumentParser) -> None:
         "--env", default=ENV_ID, help=f"Gymnasium id of a discrete environment (default: {ENV_ID})"
     )
     group.add_argument(
-        "--layout", metavar="FILE", help="ASCII map file for safevar/FourRooms-v0 (see README)"
+        "--layout",
+        metavar="FILE|NAME",
+        help=f"ASCII map file for safevar/FourRooms-v0 (see README), or a map name: {', '.join(MAPS)}",
     )
     group.add_argument(
         "--slip", type=float, help="FourRooms: probability that a move goes astray (default 0.2)"
@@ -76,9 +79,12 @@ def env_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     kwargs: dict[str, Any] = {}
     if args.layout is not None:
         path = Path(args.layout)
-        if not path.is_file():
-            raise ValueError(f"--layout {path}: no such file")
-        kwargs["layout"] = path.read_text(encoding="utf-8")
+        if path.is_file():
+            kwargs["layout"] = path.read_text(encoding="utf-8")
+        elif args.layout in MAPS:
+            kwargs["layout"] = args.layout
+        else:
+            raise ValueError(f"--layout {path}: no such file, nor a map name ({', '.join(MAPS)})")
     for name in ("slip", "slip_mode", "frozen_std"):
         if getattr(args, name, None) is not None:
             kwargs[name] = getattr(args, name)

@@ -38,6 +38,7 @@ from safevar.experiments.rundir import (
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_ac
 from safevar.tabular.evaluation import sample_rollouts
+from safevar.tabular.presets import PRESETS, preset_overrides
 
 PAPER_PSIS = (0.0, 0.05, 0.1)
 TEST_EPISODES = 100
@@ -57,12 +58,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--preset",
+        default="paper",
+        help=f"named setting: {', '.join(PRESETS['safe-ac'])} (default paper; flags override it)",
+    )
     add_env_arguments(parser)
     add_config_arguments(parser, safe_ac.Config, exclude=("psi",), group_title="Safe AC config")
 
 
 def run(args: argparse.Namespace) -> int:
-    base = config_from_args(safe_ac.Config, args, exclude=("psi",))
+    preset = preset_overrides("safe-ac", args.preset, safe_ac.Config, vars(args))
+    base = config_from_args(safe_ac.Config, args, exclude=("psi",), **preset)
     configs = [
         dataclasses.replace(base, psi=float(p)) for p in args.psi
     ]  # validates every psi before any work

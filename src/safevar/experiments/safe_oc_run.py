@@ -42,6 +42,7 @@ from safevar.experiments.rundir import (
 )
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_oc
+from safevar.tabular.presets import PRESETS, preset_overrides
 
 PAPER_PSIS = (0.0, 0.01)
 TEST_EPISODES = 100
@@ -79,13 +80,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--preset",
+        default="paper",
+        help=f"named setting: {', '.join(PRESETS['safe-oc'])} (default paper; flags override it)",
+    )
     add_env_arguments(parser)
     add_config_arguments(parser, safe_oc.Config, exclude=("psi",), group_title="Safe OC config")
 
 
 def run(args: argparse.Namespace) -> int:
     psis = [parse_psi(p) for p in args.psi]
-    base = config_from_args(safe_oc.Config, args, psi=psis[0])  # --psi is ours, not the config's list
+    preset = preset_overrides("safe-oc", args.preset, safe_oc.Config, {**vars(args), "psi": psis[0]})
+    base = config_from_args(
+        safe_oc.Config, args, psi=psis[0], **preset
+    )  # --psi is ours, not the config's list
     configs = [dataclasses.replace(base, psi=p) for p in psis]  # validates every psi before any work
     if args.test_episodes < 1:
         raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
