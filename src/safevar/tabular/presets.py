@@ -13,10 +13,11 @@ from typing import Any
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "safe-ac": {
         "paper": {},
-        "frontier": {"episodes": 12000, "lr_theta": 0.00025},
+        "frontier": {"episodes": 20000, "lr_theta": 0.0001, "lr_critic": 0.05},
     },
     "safe-oc": {
         "paper": {},
+        "frontier": {"episodes": 20000, "lr_intra": 0.001},
     },
 }
 

@@ -1,0 +1,50 @@
+"""Named presets of the tabular agents: ``--preset NAME``, explicit flags override it, unknown names are refused."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from safevar.cli import main
+from safevar.tabular import safe_ac, safe_oc
+from safevar.tabular.presets import PRESETS, preset_overrides
+
+
+@pytest.mark.parametrize(("algorithm", "cls"), [("safe-ac", safe_ac.Config), ("safe-oc", safe_oc.Config)])
+def test_every_preset_makes_a_valid_config(algorithm, cls):
+    assert PRESETS[algorithm]["paper"] == {}
+    assert len(PRESETS[algorithm]) >= 2
+    for name in PRESETS[algorithm]:
+        cls(**preset_overrides(algorithm, name, cls, {}))
+
+
+def test_flags_given_override_the_preset():
+    name = next(n for n in PRESETS["safe-ac"] if n != "paper")
+    values = PRESETS["safe-ac"][name]
+    field = next(iter(values))
+    assert field not in preset_overrides("safe-ac", name, safe_ac.Config, {field: 123})
+    assert preset_overrides("safe-ac", name, safe_ac.Config, {field: None})[field] == values[field]
+
+
+@pytest.mark.parametrize("algorithm", ["safe-ac", "safe-oc"])
+def test_unknown_preset_is_one_line_listing_the_known_ones(tmp_path, capsys, algorithm):
+    rc = main(["train", algorithm, "--preset", "fastest", "--out", str(tmp_path / "run"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert f"unknown preset 'fastest' for {algorithm}; known presets: {', '.join(PRESETS[algorithm])}" in err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("algorithm", ["safe-ac", "safe-oc"])
+def test_the_run_records_the_preset_values_and_the_flags(tmp_path, algorithm):
+    name = next(n for n in PRESETS[algorithm] if n != "paper")
+    out = tmp_path / "run"
+    rc = main(["train", algorithm, "--preset", name, "--psi", "0", "--trials", "2", "--episodes", "7",
+               "--layout", "ledge", "--test-episodes", "1", "--out", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    config = json.loads((out / "config.json").read_text())["config"]
+    assert config["trials"] == 2 and config["episodes"] == 7
+    for field, value in PRESETS[algorithm][name].items():
+        if field not in ("trials", "episodes"):
+            assert config[field] == (list(value) if isinstance(value, tuple) else value)
