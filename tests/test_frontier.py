@@ -107,3 +107,51 @@ def test_paper_map_high_end_is_the_best_deterministic_policy():
     # Avoiding the frozen diamond costs little mean and much spread.
     assert frontier_mean_at(front, 6.0) == pytest.approx(44.28, abs=0.05)
     assert 44.9 < frontier_mean_at(front, 9.33) < 45.2
+
+
+@pytest.mark.slow
+def test_no_stochastic_policy_nearby_beats_the_frontier_on_the_paper_map():
+    """Gradient ascent on E[G] - k Var[G] over softmax policies, from the frontier's best policy for k, gains < 0.01.
+
+    The exact moments are differentiated through the two linear solves (PyTorch autograd).
+    """
+    torch = pytest.importorskip("torch")
+    model, gamma, k = build_model(), 0.99, 0.01
+    front = frontier(model, gamma)
+    scores = front.mean - k * front.std**2
+    i = int(np.argmax(scores))
+    live = ~model.terminal
+    as_tensor = lambda x: torch.tensor(np.asarray(x, dtype=float), dtype=torch.float64)  # noqa: E731
+    P = model.P * live[None, None, :]
+    P[~live] = 0.0
+    r = np.einsum("sat,sat->sa", model.P, model.reward_mean)
+    e2 = np.einsum("sat,sat->sa", model.P, model.reward_var + model.reward_mean**2)
+    rv = model.P * model.reward_mean * live[None, None, :]
+    r[~live] = e2[~live] = 0.0
+    rv[~live] = 0.0
+    P, r, e2, rv, start = map(as_tensor, (P, r, e2, rv, model.start))
+    eye = torch.eye(model.n_states, dtype=torch.float64)
+    logits = torch.log(as_tensor(front.policies[i]) * 0.98 + 0.005).requires_grad_(True)
+    optimiser = torch.optim.Adam([logits], lr=0.1)
+
+    def objective():
+        pi = torch.softmax(logits, dim=-1)
+        P_pi = torch.einsum("sa,sat->st", pi, P)
+        v = torch.linalg.solve(eye - gamma * P_pi, (pi * r).sum(1))
+        m = (pi * e2).sum(1) + 2 * gamma * torch.einsum("sa,sat,t->s", pi, rv, v)
+        second = torch.linalg.solve(eye - gamma**2 * P_pi, m)
+        mean = start @ v
+        return mean - k * (start @ second - mean**2)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for _ in range(150):
+            loss = -objective()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    finally:
+        torch.set_num_threads(threads)
+    with torch.no_grad():
+        assert float(objective()) < scores[i] + 0.01

@@ -49,3 +49,11 @@ def test_runs_write_the_frontier(tmp_path, algorithm):
         gaps = [exact.frontier_distance(front, m, s) for m, s in zip(means, stds, strict=True)]
         assert run["frontier_distance"] == pytest.approx(np.mean(gaps))
         assert run["frontier_distance"] > -1e-9  # no learned policy beats the frontier here
+
+
+def test_no_frontier_with_gamma_one(tmp_path):
+    from safevar.experiments.frontier_report import add_frontier
+
+    runs = [{"exact_start_return_mean_per_trial": [1.0], "exact_start_return_std_per_trial": [0.5]}]
+    add_frontier(tmp_path, build_model(TINY), 1.0, runs, ["psi=0"])
+    assert runs[0]["frontier_distance"] is None and not (tmp_path / "frontier.png").exists()

@@ -220,8 +220,14 @@ def frontier(
        between deterministic policies with Markov stochastic ones (the kind the softmax agents learn).
 
     The default grids are ``c, k in {0} U geomspace(1e-3, 1e3, 25) / R`` with ``R`` the largest absolute mean
-    reward (both are in units of 1 / reward). ``max_switches`` (default ``4 S``) bounds each local search.
-    ``gamma`` must be < 1 (with ``gamma = 1`` a switch can make the return infinite).
+    reward (both are in units of 1 / reward). ``max_switches`` (default ``4 S``) bounds each local search; each
+    switch costs ``O(S^3)`` (measured here: the paper's 104-state map takes under a second in all, FrozenLake 8x8
+    two seconds, a 500-state Taxi about 0.3 s per switch). ``gamma`` must be < 1 (with ``gamma = 1`` a switch can
+    make the return infinite).
+
+    The frontier is over Markov policies of ``model``. A Safe OC agent's options act on ``(state, option)``, a
+    policy with memory on ``model``, which a mean-variance criterion can in principle exploit: such a policy may
+    lie above this frontier (none did in the runs measured here).
     """
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"the frontier needs gamma in [0, 1), got {gamma}")

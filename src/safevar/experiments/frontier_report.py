@@ -16,6 +16,7 @@ from safevar.envs.model import TabularModel
 from safevar.io import save_figure
 
 MEANS, STDS = "exact_start_return_mean_per_trial", "exact_start_return_std_per_trial"
+MAX_STATES = 256  # above this the local searches of exact.frontier take minutes (each switch costs O(S^3))
 
 
 def frontier_fields(front: exact.Frontier, means: Sequence[float], stds: Sequence[float]) -> dict:
@@ -36,9 +37,10 @@ def add_frontier(
     """Add :func:`frontier_fields` to every run of ``runs`` (in place) and draw ``out/frontier.png``.
 
     ``model`` is the environment's own model (a Safe OC run's options are compared with the frontier of the MDP
-    they act in). With ``gamma = 1`` there is no frontier (:func:`safevar.exact.frontier`): the fields are None.
+    they act in). With ``gamma = 1`` there is no frontier (:func:`safevar.exact.frontier`), and models of more than
+    :data:`MAX_STATES` states are skipped for time: the fields are then None and no figure is drawn.
     """
-    if gamma >= 1.0:
+    if gamma >= 1.0 or model.n_states > MAX_STATES:
         for run in runs:
             run.update(frontier_distance=None, frontier_mean_at_std=None)
         return
