@@ -257,9 +257,9 @@ class FourRoomsEnv(gym.Env):
     gymnasium.make("safevar/FourRooms-v0", layout=FOUR_ROOMS_FROZEN, slip=0.2, slip_mode="action",
                    frozen_std=8.0, goal_reward=50.0, render_mode=None, max_episode_steps=500)
     ```
-    ``layout`` is an ASCII map: ``w`` or ``#`` wall, ``f`` or ``F`` frozen, ``G`` goal (exactly one), ``S`` start
-    cells (optional), space or ``.`` free; the border must be walls. A malformed map raises ``ValueError`` naming the
-    row and column.
+    ``layout`` is a name of ``MAPS`` (``"four-rooms"``, ``"bridge"``, ``"ledge"``) or an ASCII map: ``w`` or ``#``
+    wall, ``f`` or ``F`` frozen, ``G`` goal (exactly one), ``S`` start cells (optional), space or ``.`` free; the
+    border must be walls. A malformed map raises ``ValueError`` naming the row and column.
 
     The exact model is ``env.unwrapped.model``, a :class:`safevar.envs.TabularModel` with ``P[S, A, S']``,
     ``reward_mean``, ``reward_var``, ``terminal``, ``start`` and the map geometry.
