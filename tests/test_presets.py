@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from safevar.cli import main
@@ -48,3 +49,21 @@ def test_the_run_records_the_preset_values_and_the_flags(tmp_path, algorithm):
     for field, value in PRESETS[algorithm][name].items():
         if field not in ("trials", "episodes"):
             assert config[field] == (list(value) if isinstance(value, tuple) else value)
+
+
+@pytest.mark.slow
+def test_the_frontier_preset_brings_safe_ac_near_the_frontier():
+    """On the bridge map, 10 trials at psi = 0.05: the paper's rates end ~2 below the frontier, the preset < 1."""
+    from safevar import exact
+    from safevar.envs import build_model
+
+    model = build_model("bridge")
+    front = exact.frontier(model, 0.99)
+
+    def distance(**values):
+        result = safe_ac.train(safe_ac.Config(psi=0.05, trials=10, **values), model)
+        starts = [exact.start_return(model, p, 0.99) for p in result.policy]
+        return float(np.mean([exact.frontier_distance(front, s.mean, s.std) for s in starts]))
+
+    preset = preset_overrides("safe-ac", "frontier", safe_ac.Config, {})
+    assert distance(**preset) < 1.0 < distance()
