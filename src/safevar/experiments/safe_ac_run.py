@@ -7,6 +7,8 @@ Files in ``DIR/``:
 - ``summary.json``: ``{"runs": [...]}``, one entry per psi (fields in :func:`summarise`).
 - ``learning_curves.png`` (Fig. 1a), ``policy_<psi>.png`` for psi = 0 and the largest psi (Fig. 1b, 1c),
   ``visitation_<psi>.png`` for every psi.
+- ``frontier.png``: the exact risk frontier with every trial's final policy as a point, per psi
+  (:mod:`safevar.experiments.frontier_report`, which also adds ``frontier_distance`` to each summary entry).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from safevar.analysis.metrics import last_window, window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel, make_model
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
+from safevar.experiments.frontier_report import add_frontier
 from safevar.experiments.rundir import (
     add_env_arguments,
     config_record,
@@ -37,6 +40,7 @@ from safevar.experiments.rundir import (
 )
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import safe_ac
+from safevar.tabular.presets import PRESETS, preset_overrides
 from safevar.tabular.rollouts import Rollouts, sample_rollouts
 
 PAPER_PSIS = (0.0, 0.05, 0.1)
@@ -57,12 +61,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--preset",
+        default="paper",
+        help=f"named setting: {', '.join(PRESETS['safe-ac'])} (default paper; flags override it)",
+    )
     add_env_arguments(parser)
     add_config_arguments(parser, safe_ac.Config, exclude=("psi",), group_title="Safe AC config")
 
 
 def run(args: argparse.Namespace) -> int:
-    base = config_from_args(safe_ac.Config, args, exclude=("psi",))
+    preset = preset_overrides("safe-ac", args.preset, safe_ac.Config, vars(args))
+    base = config_from_args(safe_ac.Config, args, exclude=("psi",), **preset)
     configs = [
         dataclasses.replace(base, psi=float(p)) for p in args.psi
     ]  # validates every psi before any work
@@ -154,6 +164,11 @@ def point_labels(points: list[Point]) -> list[tuple[str, str]] | None:
              slug(p.values)) for p in points]  # fmt: skip
 
 
+def frontier_labels(points: list[Point], labels: list[tuple[str, str]] | None) -> list[str]:
+    """The legend entry of each point in ``frontier.png``."""
+    return [psi_label(p.config.psi) for p in points] if labels is None else [label for label, _ in labels]
+
+
 def write_outputs(
     out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
 ) -> dict:
@@ -182,7 +197,9 @@ def write_outputs(
         policy=np.stack([r.policy for r, _ in results]),
         test_visits=np.stack([ro.visits for _, ro in results]),
     )
-    draw_figures(out, model, results, point_labels(points))
+    labels = point_labels(points)
+    add_frontier(out, model, [c.gamma for c in configs], runs, frontier_labels(points, labels))
+    draw_figures(out, model, results, labels)
     return {"algorithm": "safe-ac", "env": env, "runs": runs}
 
 

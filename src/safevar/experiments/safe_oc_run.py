@@ -13,7 +13,8 @@ Files in ``DIR/``:
 - ``summary.json``: ``{"runs": [...]}``, one entry per psi (fields in :func:`summarise`).
 - ``fig2_visitation.png`` (test-phase visit counts, one heatmap per psi), ``fig4_learning_curves.png`` (return and
   sum of |TD errors| per episode), ``fig5_trajectories.png`` (one sampled trajectory per psi coloured by option),
-  ``terminations_<psi>.png`` (beta of each option on the map, trial 0).
+  ``terminations_<psi>.png`` (beta of each option on the map, trial 0), ``frontier.png`` (the exact risk frontier
+  of the MDP with every trial's final options as a point; :mod:`safevar.experiments.frontier_report`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from safevar.analysis.metrics import last_window, window_mean
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel, make_model
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
+from safevar.experiments.frontier_report import add_frontier
 from safevar.experiments.rundir import (
     add_env_arguments,
     config_record,
@@ -42,6 +44,7 @@ from safevar.experiments.rundir import (
 )
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import option_model, safe_oc
+from safevar.tabular.presets import PRESETS, preset_overrides
 from safevar.tabular.rollouts import Rollouts
 
 PAPER_PSIS = (0.0, 0.01)
@@ -80,13 +83,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--preset",
+        default="paper",
+        help=f"named setting: {', '.join(PRESETS['safe-oc'])} (default paper; flags override it)",
+    )
     add_env_arguments(parser)
     add_config_arguments(parser, safe_oc.Config, exclude=("psi",), group_title="Safe OC config")
 
 
 def run(args: argparse.Namespace) -> int:
     psis = [parse_psi(p) for p in args.psi]
-    base = config_from_args(safe_oc.Config, args, psi=psis[0])  # --psi is ours, not the config's list
+    preset = preset_overrides("safe-oc", args.preset, safe_oc.Config, {**vars(args), "psi": psis[0]})
+    base = config_from_args(
+        safe_oc.Config, args, psi=psis[0], **preset
+    )  # --psi is ours, not the config's list
     configs = [dataclasses.replace(base, psi=p) for p in psis]  # validates every psi before any work
     if args.test_episodes < 1:
         raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
@@ -214,7 +225,10 @@ def write_outputs(
     )
     from safevar.experiments.safe_ac_run import point_labels
 
-    draw_figures(out, model, results, point_labels(points))
+    labels = point_labels(points)
+    legend = [psi_label(c.psi) for c in configs] if labels is None else [label for label, _ in labels]
+    add_frontier(out, model, [c.gamma for c in configs], runs, legend)
+    draw_figures(out, model, results, labels)
     return {"algorithm": "safe-oc", "env": env, "runs": runs}
 
 
