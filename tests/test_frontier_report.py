@@ -55,5 +55,20 @@ def test_no_frontier_with_gamma_one(tmp_path):
     from safevar.experiments.frontier_report import add_frontier
 
     runs = [{"exact_start_return_mean_per_trial": [1.0], "exact_start_return_std_per_trial": [0.5]}]
-    add_frontier(tmp_path, build_model(TINY), 1.0, runs, ["psi=0"])
+    add_frontier(tmp_path, build_model(TINY), [1.0], runs, ["psi=0"])
     assert runs[0]["frontier_distance"] is None and not (tmp_path / "frontier.png").exists()
+
+
+def test_runs_of_different_discounts_are_each_held_to_their_own_frontier(tmp_path):
+    from safevar.experiments.frontier_report import add_frontier
+
+    model = build_model(TINY)
+    fronts = {g: exact.frontier(model, g) for g in (0.9, 0.99)}
+    runs = [
+        {"exact_start_return_mean_per_trial": [fronts[g].envelope_mean[-1] - 1.0],
+         "exact_start_return_std_per_trial": [fronts[g].envelope_std[-1]]}
+        for g in (0.9, 0.99)
+    ]  # fmt: skip
+    add_frontier(tmp_path, model, [0.9, 0.99], runs, ["gamma=0.9", "gamma=0.99"])
+    assert [r["frontier_distance"] for r in runs] == pytest.approx([1.0, 1.0])
+    assert not (tmp_path / "frontier.png").exists()  # one figure holds one frontier
