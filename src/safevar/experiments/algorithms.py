@@ -96,6 +96,9 @@ class Algorithm:
       experiment (npz, figures) and return its summary dict; the sweep layer writes it to ``summary.json``.
       ``timing`` False drops wall-clock fields, so that the summary depends only on the configs.
     - ``report(point) -> ReportData``: the per-trial numbers that ``safevar report`` analyses.
+    - ``read_run(dir) -> (env, points) | None``: the points of a finished ``safevar train`` (or ``reproduce``) run
+      directory of this algorithm, with the arrays ``report`` reads; None when ``dir`` is not one. ``safevar
+      report`` takes such directories as well as sweeps.
     - ``default_env``: the environment of an experiment that names none.
     - ``trials_per_job``: None batches all of a point's trials in one job; k splits them into jobs of k trials
       (``options["trials"]`` of them in all).
@@ -110,6 +113,7 @@ class Algorithm:
     check: Callable[..., None] | None = None
     trials_per_job: int | None = None
     default_env: str = ""  # the env of an experiment that names none (Safe PPO's env is a config field)
+    read_run: Callable[[Path], tuple[str, list[Point]] | None] | None = None
 
 
 def get(name: str) -> Algorithm:

@@ -11,32 +11,67 @@ bootstrap bands, performance profiles. The statistics are :mod:`safevar.analysis
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from safevar.analysis import stats
-from safevar.experiments.algorithms import ReportData, get
+from safevar.analysis.risk import cvar
+from safevar.experiments.algorithms import REGISTRY, Point, ReportData, get
 from safevar.io import atomic_open, save_figure
 
 ALPHA = 0.05
+CVAR_ALPHA = 0.1  # stats.within_policy's default
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dirs", nargs="+", type=Path, metavar="DIR", help="finished sweep directories")
+    parser.add_argument("dirs", nargs="+", type=Path, metavar="DIR",
+                        help="finished sweep, train or reproduce directories")  # fmt: skip
     parser.add_argument("--out", type=Path, help="where report.md and report/ go (default: the first DIR)")
     parser.add_argument(
         "--reps", type=int, default=stats.REPS, help=f"bootstrap resamples (default {stats.REPS})"
     )
 
 
-def load_experiments(out: Path) -> list[dict[str, Any]]:
-    """Every experiment of a finished sweep directory with its points' report data."""
+@dataclasses.dataclass(frozen=True)
+class Section:
+    """One experiment of a report: a sweep's experiment, or a train or reproduce run directory."""
+
+    dir: Path
+    name: str
+    algorithm: str
+    env: str
+    points: list[tuple[Point, ReportData]]
+
+
+def load_experiments(out: Path) -> list[Section]:
+    """Every experiment in ``out`` with its points' report data: each experiment of a finished sweep, or the run
+    of a ``safevar train`` directory, or the runs of a ``safevar reproduce all`` directory (its subfolders)."""
     from safevar.experiments import sweep
 
-    if not (out / sweep.PLAN_FILE).is_file() or not (out / "sweep.toml").is_file():
-        raise FileNotFoundError(f"{out} is not a sweep directory (no {sweep.PLAN_FILE} and sweep.toml)")
+    if (out / sweep.PLAN_FILE).is_file() and (out / "sweep.toml").is_file():
+        return _sweep_sections(out)
+    run = _run_section(out)
+    if run is not None:
+        return [run]
+    children = [s for child in _subdirs(out) if (s := _run_section(child)) is not None]
+    if children:
+        return children
+    raise FileNotFoundError(
+        f"{out} is not a sweep, train or reproduce directory (no {sweep.PLAN_FILE} and sweep.toml, "
+        "config.json and returns.npz, or sweep.json)"
+    )
+
+
+def _subdirs(out: Path) -> list[Path]:
+    return sorted(p for p in out.iterdir() if p.is_dir()) if out.is_dir() else []
+
+
+def _sweep_sections(out: Path) -> list[Section]:
+    from safevar.experiments import sweep
+
     parsed = sweep.parse((out / "sweep.toml").read_text(encoding="utf-8"), str(out / "sweep.toml"))
     found = []
     for experiment in parsed.experiments:
@@ -48,9 +83,20 @@ def load_experiments(out: Path) -> list[dict[str, Any]]:
             )
         algorithm = get(experiment.algorithm)
         points = sweep.collect(experiment, jobs)
-        found.append({"dir": out, "experiment": experiment,
-                      "points": [(p, algorithm.report(p)) for p in points]})  # fmt: skip
+        found.append(Section(out, experiment.name, experiment.algorithm, experiment.env,
+                             [(p, algorithm.report(p)) for p in points]))  # fmt: skip
     return found
+
+
+def _run_section(out: Path) -> Section | None:
+    """The run of a ``train`` or ``reproduce`` directory, read by the algorithm that wrote it; None if none did."""
+    for name in REGISTRY:
+        algorithm = get(name)
+        found = algorithm.read_run(out) if algorithm.read_run is not None else None
+        if found is not None:
+            env, points = found
+            return Section(out, out.resolve().name, name, env, [(p, algorithm.report(p)) for p in points])
+    return None
 
 
 def label(values: dict[str, Any]) -> str:
@@ -73,8 +119,13 @@ def _psi_zero(psi: Any) -> bool:
     return all(p == 0 for p in psi) if isinstance(psi, list | tuple) else psi == 0
 
 
+ONE_TRIAL = "n/a (one trial)"
+
+
 def comparison(base: ReportData, safe: ReportData, name: str, reps: int) -> tuple[str, dict[str, Any]]:
     """One sentence (and its numbers) comparing a penalised point with its psi = 0 baseline."""
+    if base.final.size < 2 or safe.final.size < 2:
+        return f"{name} against psi = 0: {ONE_TRIAL}: no across-trial spread to compare.", {}
     s0 = stats.std_interval(base.spread, reps=reps)
     s1 = stats.std_interval(safe.spread, reps=reps)
     ratio = stats.std_ratio(base.spread, safe.spread, reps=reps)
@@ -96,29 +147,67 @@ def comparison(base: ReportData, safe: ReportData, name: str, reps: int) -> tupl
     return sentence, numbers
 
 
+def point_estimates(points: list[tuple[Point, ReportData]], reps: int) -> dict[str, dict[str, Any]]:
+    """Per point label: ``mean``, ``iqm`` and ``std`` (across trials) as :class:`stats.Estimate`, and the
+    within-policy figures (``within``, or None); a point with one trial has its mean and IQM with an empty
+    interval (the value itself) and no std (None)."""
+    several = {label(p.values): d.final for p, d in points if d.final.size >= 2}
+    out = stats.interval_estimates(several, reps=reps) if several else {}
+    for point, data in points:
+        name = label(point.values)
+        rollouts = data.rollouts
+        if data.final.size >= 2:
+            out[name]["std"] = stats.std_interval(data.spread, reps=reps)
+            usable = rollouts is not None and rollouts.ndim == 2 and rollouts.shape[1] >= 2
+            out[name]["within"] = stats.within_policy(rollouts, reps=reps) if usable else None
+        else:
+            value = float(data.final[0])
+            out[name] = {"mean": stats.Estimate(value, value, value), "iqm": stats.Estimate(value, value, value),
+                         "std": None, "within": None}  # fmt: skip
+            if rollouts is not None and rollouts.ndim == 2 and rollouts.shape[1] >= 2:
+                std = float(rollouts[0].std(ddof=stats.DDOF))
+                tail = float(cvar(rollouts[0], CVAR_ALPHA))
+                out[name]["within"] = stats.WithinPolicy(
+                    stats.Estimate(std, std, std), stats.Estimate(tail, tail, tail), CVAR_ALPHA
+                )
+    return out
+
+
+def _cell(estimate: stats.Estimate | None, trials: int, digits: int = 2) -> str:
+    if estimate is None:
+        return ONE_TRIAL if trials < 2 else "n/a"
+    if trials < 2:
+        return f"{estimate.value:.{digits}f} [{ONE_TRIAL}]"
+    return estimate.text(digits)
+
+
 def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS) -> Path:
     """Write ``out/report.md`` and ``out/report/*.png``; return the path of report.md."""
-    experiments = [e for d in dirs for e in load_experiments(d)]
+    sections = [e for d in dirs for e in load_experiments(d)]
     figures = out / "report"
-    lines = ["# Report", "", f"Sweeps: {', '.join(str(d) for d in dirs)}. Intervals are 95% percentile bootstrap "
-             f"intervals over trials ({reps} resamples, seeded); stds are sample stds (ddof = 1) across trials.", ""]  # fmt: skip
-    for number, entry in enumerate(experiments):
-        experiment, points = entry["experiment"], entry["points"]
+    lines = ["# Report", "", f"Runs: {', '.join(str(d) for d in dirs)}. Intervals are 95% percentile bootstrap "
+             f"intervals over trials ({reps} resamples, seeded); stds are sample stds (ddof = 1) across trials. "
+             f"A point with one trial has no across-trial statistics: they read {ONE_TRIAL}.", ""]  # fmt: skip
+    for number, section in enumerate(sections):
+        points = section.points
         first = points[0][1]
-        lines += [f"## {experiment.name}: {experiment.algorithm} on {experiment.env}", ""]
+        lines += [f"## {section.name}: {section.algorithm} on {section.env}", ""]
         lines += [f"Final score of a trial: its {first.y_label} at the end of training (tabular agents: the "
                   "mean over its last 100 episodes). The across-trial std is taken over the same values as the "
                   "summary's (tabular: each of the last 100 episodes, averaged; Safe PPO: the final score), "
                   "within-policy figures over each final policy's test rollouts.", ""]  # fmt: skip
         header = "| point | trials | mean | IQM | across-trial std | within-policy std | CVaR 10% |"
         lines += [header, "|" + "---|" * 7]
-        estimates = stats.interval_estimates({label(p.values): d.final for p, d in points}, reps=reps)
+        estimates = point_estimates(points, reps)
         for point, data in points:
-            name = label(point.values)
-            std = stats.std_interval(data.spread, reps=reps)
-            within = stats.within_policy(data.rollouts, reps=reps) if data.rollouts is not None else None
-            cells = [name, str(data.final.size), estimates[name]["mean"].text(2), estimates[name]["iqm"].text(2),
-                     std.text(2), within.std.text(2) if within else "n/a", within.cvar.text(2) if within else "n/a"]  # fmt: skip
+            name, trials = label(point.values), data.final.size
+            own = estimates[name]
+            within = own["within"]
+            cells = [name, str(trials), _cell(own["mean"], trials), _cell(own["iqm"], trials),
+                     _cell(own["std"], trials), _cell(within.std if within else None, 2),
+                     _cell(within.cvar if within else None, 2)]  # fmt: skip
+            if within is not None and trials < 2:
+                cells[5:] = [_cell(within.std, 1), _cell(within.cvar, 1)]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
         sentences = []
@@ -132,8 +221,8 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS) -> Path:
             sentences.append(f"- {sentence}")
         if sentences:
             lines += ["Against psi = 0 with the same other values:", "", *sentences, ""]
-        stem = f"{number:02d}-{experiment.name}"
-        _draw(points, estimates, experiment, figures, stem, reps)
+        stem = f"{number:02d}-{section.name}"
+        _draw(points, estimates, section, figures, stem, reps)
         lines += [f"![intervals](report/{stem}-intervals.png)", f"![curves](report/{stem}-curves.png)",
                   f"![profiles](report/{stem}-profiles.png)", ""]  # fmt: skip
     path = out / "report.md"
@@ -142,7 +231,7 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS) -> Path:
     return path
 
 
-def _draw(points: list, estimates: dict, experiment: Any, figures: Path, stem: str, reps: int) -> None:
+def _draw(points: list, estimates: dict, section: Section, figures: Path, stem: str, reps: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,33 +241,37 @@ def _draw(points: list, estimates: dict, experiment: Any, figures: Path, stem: s
     from safevar.analysis.plots import colour
 
     names = [label(p.values) for p, _ in points]
+    shown = [f"{n} ({ONE_TRIAL})" if d.final.size < 2 else n for n, (_, d) in zip(names, points, strict=True)]
     fig, axes = plt.subplots(1, 3, figsize=(15, 0.5 * len(points) + 2.5), sharey=True)
     for ax, metric in zip(axes, ("mean", "iqm", "std"), strict=True):
-        for i, ((_, data), name) in enumerate(zip(points, names, strict=True)):
-            est = estimates[name][metric] if metric != "std" else stats.std_interval(data.spread, reps=reps)
+        for i, (name, text) in enumerate(zip(names, shown, strict=True)):
+            est = estimates[name][metric]
+            if est is None:  # one trial: no across-trial std
+                continue
             ax.errorbar([est.value], [i], xerr=[[est.value - est.low], [est.high - est.value]], fmt="o",
-                        color=colour(i), capsize=4, label=name)  # fmt: skip
-        ax.set_yticks(range(len(names)), names)
+                        color=colour(i), capsize=4, label=text)  # fmt: skip
+        ax.set_yticks(range(len(names)), shown)
         ax.set_title(
             {"mean": "mean final score", "iqm": "IQM of the final score", "std": "across-trial std"}[metric]
         )
         ax.set_xlabel(points[0][1].y_label if metric != "std" else "std (ddof = 1)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("grid point")
-    axes[-1].legend(fontsize="small", loc="best", title="95% bootstrap intervals")
-    fig.suptitle(f"{experiment.name}: {experiment.algorithm} on {experiment.env}")
+    axes[0].legend(fontsize="small", loc="best", title="95% bootstrap intervals")
+    fig.suptitle(f"{section.name}: {section.algorithm} on {section.env}")
     save_figure(fig, figures / f"{stem}-intervals.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for i, ((_, data), name) in enumerate(zip(points, names, strict=True)):
+    for i, ((_, data), text) in enumerate(zip(points, shown, strict=True)):
         width = max(1, data.curves.shape[1] // 100)
         curves = smooth(data.curves, width) if width > 1 else data.curves
         step = max(1, curves.shape[1] // 200)
         mean, low, high = stats.mean_band(curves[:, ::step], reps=min(reps, 500))
         x = data.x[::step]
-        ax.plot(x, mean, color=colour(i), label=name)
-        ax.fill_between(x, low, high, color=colour(i), alpha=0.2, linewidth=0)
-    ax.set_title(f"{experiment.name}: mean across trials, 95% bootstrap band")
+        ax.plot(x, mean, color=colour(i), label=text)
+        if data.final.size >= 2:
+            ax.fill_between(x, low, high, color=colour(i), alpha=0.2, linewidth=0)
+    ax.set_title(f"{section.name}: mean across trials, 95% bootstrap band")
     ax.set_xlabel(points[0][1].x_label)
     ax.set_ylabel(points[0][1].y_label)
     ax.legend(fontsize="small")
@@ -190,11 +283,12 @@ def _draw(points: list, estimates: dict, experiment: Any, figures: Path, stem: s
     taus = np.linspace(everything.min(), everything.max(), 101)
     profiles = stats.performance_profiles(finals, taus, reps=min(reps, 1000))
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for i, name in enumerate(names):
+    for i, (name, text) in enumerate(zip(names, shown, strict=True)):
         profile, low, high = profiles[name]
-        ax.plot(taus, profile, color=colour(i), label=name)
-        ax.fill_between(taus, low, high, color=colour(i), alpha=0.15, linewidth=0)
-    ax.set_title(f"{experiment.name}: performance profiles")
+        ax.plot(taus, profile, color=colour(i), label=text)
+        if finals[name].size >= 2:
+            ax.fill_between(taus, low, high, color=colour(i), alpha=0.15, linewidth=0)
+    ax.set_title(f"{section.name}: performance profiles, 95% bootstrap bands")
     ax.set_xlabel(f"final score tau ({points[0][1].y_label})")
     ax.set_ylabel("fraction of trials with score > tau")
     ax.legend(fontsize="small")

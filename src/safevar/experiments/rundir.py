@@ -19,6 +19,7 @@ from safevar import __version__, exact
 from safevar.analysis.metrics import across_trial_std, window_mean
 from safevar.envs import ENV_ID
 from safevar.envs.model import TabularModel, make_model
+from safevar.io import read_json
 
 
 def check_destination(out: str | os.PathLike, overwrite: bool) -> Path:
@@ -139,3 +140,32 @@ def exact_summary(models_and_policies, gamma: float) -> dict:
             means.append(float("nan"))
             stds.append(float("nan"))
     return {"exact_start_return_mean": float(np.mean(means)), "exact_start_return_std": float(np.mean(stds))}
+
+
+def read_tabular_run(
+    out: Path, algorithm: str
+) -> tuple[dict[str, Any], list[dict[str, Any]], list[dict[str, Any]], dict[str, np.ndarray]] | None:
+    """A tabular run directory written by ``algorithm`` (``config.json`` and ``returns.npz``), read back:
+    ``(record, configs, values, arrays)``, with each point's config dict and the values that tell the points
+    apart (psi first, then every other field that varies); None when ``out`` is not such a directory."""
+    path = out / "config.json"
+    if not path.is_file() or not (out / "returns.npz").is_file():
+        return None
+    record = read_json(path)
+    if not isinstance(record, dict) or record.get("algorithm") != algorithm:
+        return None
+    try:
+        if "points" in record:
+            configs = [dict(c) for c in record["points"]]
+        else:
+            configs = [{**record["config"], "psi": psi} for psi in record["config"]["psi"]]
+        record["env"], record["env_kwargs"], record["test_episodes"]  # noqa: B018 - present, or KeyError
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path} is not the config of a {algorithm} run") from None
+    varying = [k for k in configs[0] if k != "psi" and any(c.get(k) != configs[0][k] for c in configs)]
+    values = [{"psi": c["psi"], **{k: c[k] for k in varying}} for c in configs]
+    with np.load(out / "returns.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    if arrays.get("discounted_returns", np.empty(0)).shape[:1] != (len(configs),):
+        raise ValueError(f"{out / 'returns.npz'} does not hold the {len(configs)} points of {path}")
+    return record, configs, values, arrays

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from safevar.analysis.metrics import last_window, window_mean
-from safevar.config import add_config_arguments, config_from_args, config_to_dict
+from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
 from safevar.envs.model import TabularModel, make_model
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.rundir import (
@@ -38,11 +38,12 @@ from safevar.experiments.rundir import (
     exact_summary,
     learning_summary,
     model_from_args,
+    read_tabular_run,
     staged_run,
 )
 from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import option_model, safe_oc
-from safevar.tabular.rollouts import Rollouts
+from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
 
 PAPER_PSIS = (0.0, 0.01)
 TEST_EPISODES = 100
@@ -224,7 +225,30 @@ def report_data(point: Point) -> ReportData:
     curves = arrays["result.discounted_returns"]
     return ReportData(curves=curves, final=last_window(curves).mean(axis=1), x=np.arange(1, curves.shape[1] + 1),
                       x_label="episode", y_label="discounted return", spread=last_window(curves),
-                      rollouts=arrays["rollouts.discounted_returns"])  # fmt: skip
+                      rollouts=arrays.get("rollouts.discounted_returns"))  # fmt: skip
+
+
+def read_run(out: Path) -> tuple[str, list[Point]] | None:
+    """The points of a ``train safe-oc`` or ``reproduce oc`` directory, for ``safevar report``; None when ``out``
+    is not one. The test rollouts are drawn again from the saved final options with the run's seed (see
+    :func:`safevar.experiments.safe_ac_run.read_run`)."""
+    found = read_tabular_run(out, "safe-oc")
+    if found is None:
+        return None
+    record, configs, values, arrays = found
+    model = model_for(record["env"], record["env_kwargs"])
+    points = []
+    for index, (config_dict, point_values) in enumerate(zip(configs, values, strict=True)):
+        config = config_from_dict(safe_oc.Config, config_dict)
+        rollouts = sample_option_rollouts(
+            model, arrays["intra_policy"][index], arrays["termination"][index], arrays["option_policy"][index],
+            record["test_episodes"], seed=config.seed, gamma=config.gamma, max_steps=config.max_steps,
+        )  # fmt: skip
+        job = {"result.discounted_returns": arrays["discounted_returns"][index]}
+        if np.array_equal(rollouts.visits, arrays["test_visits"][index]):
+            job["rollouts.discounted_returns"] = rollouts.discounted_returns
+        points.append(Point(index, config, point_values, [job]))
+    return record["env"], points
 
 
 def check(config: safe_oc.Config, env: str, env_kwargs: dict, options: dict) -> None:
@@ -242,6 +266,7 @@ ALGORITHM = Algorithm(
     options={"test_episodes": TEST_EPISODES},
     check=check,
     default_env=safe_oc.DEFAULT_ENV,
+    read_run=read_run,
 )
 
 

@@ -70,12 +70,7 @@ def run(args: argparse.Namespace) -> int:
         given = [f.name for f in dataclasses.fields(Config) if getattr(args, f.name, None) is not None]
         if given or args.psi is not None or args.trials is not None:
             raise ValueError("--resume continues the run as it was configured; pass only --out and --workers")
-        record = read_json(sweep_path)
-        try:
-            base = config_from_dict(Config, record["config"])
-            psis, trials = [float(p) for p in record["psi"]], int(record["trials"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{sweep_path} is not a Safe PPO sweep file ({exc})") from None
+        base, psis, trials = read_sweep_file(out)
     else:
         if (out / SWEEP_FILE).exists():
             raise ValueError(
@@ -96,16 +91,60 @@ def run(args: argparse.Namespace) -> int:
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
 
-    experiment = sweep.Experiment(
-        "safe-ppo", "safe-ppo", base.env, {}, {"trials": trials},
-        [(config_to_dict(dataclasses.replace(base, psi=psi)), {"psi": psi}) for psi in psis],
-    )  # fmt: skip
     summary = sweep.run_here(
-        experiment, out, out / JOBS_DIR, workdir_of=lambda e, i, values: str(out / f"psi-{values['psi']:g}"),
+        experiment_of(base, psis, trials), out, out / JOBS_DIR, workdir_of=_workdir_of(out),
         workers=min(workers, len(psis) * trials),
     )  # fmt: skip
     _print_summary(summary)
     return 0
+
+
+def read_sweep_file(out: Path) -> tuple[Any, list[float], int]:
+    """The base config, psi values and number of trials of the run in ``out`` (its ``sweep.json``)."""
+    from safevar.deep.safe_ppo import Config
+
+    sweep_path = out / SWEEP_FILE
+    record = read_json(sweep_path)
+    try:
+        base = config_from_dict(Config, record["config"])
+        psis, trials = [float(p) for p in record["psi"]], int(record["trials"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{sweep_path} is not a Safe PPO sweep file ({exc})") from None
+    return base, psis, trials
+
+
+def experiment_of(base: Any, psis: list[float], trials: int) -> Any:
+    """A ``train safe-ppo`` run as a one-experiment sweep (one point per psi)."""
+    from safevar.experiments import sweep
+
+    return sweep.Experiment(
+        "safe-ppo", "safe-ppo", base.env, {}, {"trials": trials},
+        [(config_to_dict(dataclasses.replace(base, psi=psi)), {"psi": psi}) for psi in psis],
+    )  # fmt: skip
+
+
+def _workdir_of(out: Path) -> Any:
+    return lambda experiment, index, values: str(out / f"psi-{values['psi']:g}")
+
+
+def read_run(out: Path) -> tuple[str, list[Point]] | None:
+    """The points of a finished ``train safe-ppo`` directory (its ``sweep.json`` and job files), for ``safevar
+    report``; None when ``out`` is not one."""
+    from safevar.experiments import sweep
+    from safevar.experiments.jobs import DONE
+
+    if not (out / SWEEP_FILE).is_file():
+        return None
+    base, psis, trials = read_sweep_file(out)
+    experiment = experiment_of(base, psis, trials)
+    jobs = sweep.plan(experiment, out, workdir_of=_workdir_of(out), state_root=out / JOBS_DIR)
+    missing = [job.id for job, state in jobs if not (state / DONE).is_file()]
+    if missing:
+        raise ValueError(
+            f"{out}: {len(missing)} of {len(jobs)} trials have not finished (first: {missing[0]}); "
+            f"see safevar status {out}"
+        )
+    return base.env, sweep.collect(experiment, jobs)
 
 
 # ------------------------------------------------------------------------------- the algorithm, for the sweeps
@@ -235,6 +274,7 @@ ALGORITHM = Algorithm(
     options={"trials": 1},
     check=check,
     trials_per_job=TRIALS_PER_JOB,
+    read_run=read_run,
 )
 
 

@@ -1,0 +1,157 @@
+"""safevar report on sweep, train and reproduce directories, and on runs of one trial."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safevar.cli import main
+from safevar.envs.model import make_model
+from safevar.experiments import report, sweep
+from safevar.experiments.algorithms import get
+from safevar.tabular import safe_oc
+
+TABULAR = """
+name = "tiny"
+[[experiment]]
+name = "ac"
+algorithm = "safe-ac"
+test_episodes = 5
+[experiment.config]
+trials = 3
+episodes = 20
+[experiment.grid]
+psi = [0.0, 0.1]
+"""
+
+
+def same_points(a: report.Section, b: report.Section) -> None:
+    assert [p.values for p, _ in a.points] == [p.values for p, _ in b.points]
+    for (pa, da), (pb, db) in zip(a.points, b.points, strict=True):
+        assert pa.config == pb.config
+        for field in ("curves", "final", "x", "spread", "rollouts"):
+            np.testing.assert_array_equal(getattr(da, field), getattr(db, field), err_msg=field)
+
+
+def test_a_train_directory_reports_the_numbers_of_the_same_sweep(tmp_path, capsys):
+    (experiment,) = sweep.parse(TABULAR).experiments
+    swept = tmp_path / "swept"  # the sweep's experiment, in this process, its job files kept
+    sweep.run_here(experiment, swept, swept / "jobs", progress=False)
+    jobs = sweep.plan(experiment, swept, state_root=swept / "jobs")
+    algorithm = get("safe-ac")
+    points = [(p, algorithm.report(p)) for p in sweep.collect(experiment, jobs)]
+    from_jobs = report.Section(swept, "ac", "safe-ac", experiment.env, points)
+    trained = tmp_path / "trained"
+    argv = [
+        "train",
+        "safe-ac",
+        "--psi",
+        "0",
+        "0.1",
+        "--trials",
+        "3",
+        "--episodes",
+        "20",
+        "--test-episodes",
+        "5",
+    ]
+    assert main([*argv, "--out", str(trained), "--quiet"]) == 0
+    (from_train,) = report.load_experiments(trained)
+    (from_folder,) = report.load_experiments(swept)  # a sweep's experiment folder is a run directory too
+    assert from_train.algorithm == "safe-ac" and from_train.name == "trained"
+    assert from_jobs.points[0][1].rollouts is not None
+    same_points(from_jobs, from_train)  # the rollouts drawn again are the run's own, bit for bit
+    same_points(from_jobs, from_folder)
+    capsys.readouterr()
+    assert main(["report", str(trained), "--reps", "200"]) == 0
+    text = (trained / "report.md").read_text()
+    assert "## trained: safe-ac on safevar/FourRooms-v0" in text and "psi = 0.1 " in text and "p = " in text
+    assert text.count("n/a") == 1  # (the header's) three trials and test rollouts: every figure is there
+    assert (trained / "report" / "00-trained-curves.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_a_safe_oc_run_gets_its_own_test_rollouts_back(tmp_path):
+    out = tmp_path / "oc"
+    argv = [
+        "train",
+        "safe-oc",
+        "--psi",
+        "0",
+        "0.01",
+        "--trials",
+        "2",
+        "--episodes",
+        "15",
+        "--test-episodes",
+        "4",
+    ]
+    assert main([*argv, "--out", str(out), "--quiet"]) == 0
+    (section,) = report.load_experiments(out)
+    model = make_model(safe_oc.DEFAULT_ENV)
+    for point, data in section.points:
+        result = safe_oc.train(point.config, model)
+        expected = safe_oc.sample_rollouts(result, 4)
+        np.testing.assert_array_equal(data.curves, result.discounted_returns)
+        np.testing.assert_array_equal(data.rollouts, expected.discounted_returns)
+
+
+@pytest.mark.slow
+def test_one_trial_reports_na_and_reproduce_all_and_safe_ppo_directories_are_read(tmp_path, capsys):
+    parent = tmp_path / "reproduce"  # the layout of `safevar reproduce all`: DIR/fig1, DIR/oc
+    ac = [
+        "train",
+        "safe-ac",
+        "--psi",
+        "0",
+        "0.1",
+        "--trials",
+        "1",
+        "--episodes",
+        "20",
+        "--test-episodes",
+        "5",
+    ]
+    assert main([*ac, "--out", str(parent / "fig1"), "--quiet"]) == 0
+    oc = [
+        "train",
+        "safe-oc",
+        "--psi",
+        "0",
+        "0.01",
+        "--trials",
+        "2",
+        "--episodes",
+        "15",
+        "--test-episodes",
+        "4",
+    ]
+    assert main([*oc, "--out", str(parent / "oc"), "--quiet"]) == 0
+    ppo = tmp_path / "ppo"
+    argv = ["train", "safe-ppo", "--env", "Pendulum-v1", "--psi", "0", "0.15", "--total-steps", "256",
+            "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "4", "--update-epochs", "1",
+            "--max-episode-steps", "50", "--tensorboard", "false", "--workers", "1", "--out", str(ppo)]  # fmt: skip
+    assert main(argv) == 0  # one trial per psi, the default
+    capsys.readouterr()
+    out = tmp_path / "report"
+    assert main(["report", str(parent), str(ppo), "--out", str(out), "--reps", "200"]) == 0
+    text = (out / "report.md").read_text()
+    for heading in ("## fig1: safe-ac on", "## oc: safe-oc on", "## ppo: safe-ppo on Pendulum-v1"):
+        assert heading in text, text
+    fig1 = text[text.index("## fig1") : text.index("## oc")]
+    assert "| psi = 0 | 1 |" in fig1 and "| n/a (one trial) |" in fig1  # no across-trial std of one trial
+    assert "psi = 0.1 against psi = 0: n/a (one trial)" in fig1
+    ppo_part = text[text.index("## ppo") :]
+    assert "| psi = 0.15 | 1 |" in ppo_part and "n/a (one trial)" in ppo_part
+    oc_part = text[text.index("## oc") : text.index("## ppo")]
+    assert "n/a (one trial)" not in oc_part and "Brown-Forsythe" in oc_part  # two trials: the statistics
+    pngs = sorted(p.name for p in (out / "report").glob("*.png"))
+    assert len(pngs) == 9 and "00-fig1-intervals.png" in pngs and "02-ppo-curves.png" in pngs
+
+
+def test_a_directory_that_holds_no_run_is_a_one_line_error(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "empty")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a sweep, train or reproduce directory" in err, err
