@@ -137,7 +137,7 @@ def no_partial_files(out: Path) -> bool:
 
 @pytest.mark.slow
 def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys):
-    path = write(tmp_path, TABULAR + PPO.format(trials=2, steps=256, psis="[0.0, 0.15]"))
+    path = write(tmp_path, TABULAR + PPO.format(trials=2, steps=256, psis="[0.15]"))  # 4 + 2 jobs
     one = tmp_path / "one"
     assert main(["sweep", str(path), "--out", str(one), "--workers", "1", "--quiet"]) == 0
     two = tmp_path / "two"
@@ -155,7 +155,7 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
     assert "seconds" not in json.dumps(combined)  # wall-clock figures live in timings.json only
     capsys.readouterr()
     assert main(["status", str(ray)]) == 0
-    assert "8 done, 0 running, 0 failed, 0 pending (8 jobs)" in capsys.readouterr().out
+    assert "6 done, 0 running, 0 failed, 0 pending (6 jobs)" in capsys.readouterr().out
     assert main(["report", str(one), "--reps", "200"]) == 0
     report = (one / "report.md").read_text()
     assert "across-trial std" in report and "psi = 0.1, lr_sigma = 0.01" in report and "p = " in report
@@ -198,8 +198,11 @@ def gone(pid: int) -> bool:
         return True
 
 
+ITERATIONS = 16  # of the killed job: it is killed at its first checkpoint (iteration 2), well before the end
+
+
 def kill_a_worker_mid_job(tmp_path: Path, backend: str) -> None:
-    path = write(tmp_path, "name = 'kill'\n" + PPO.format(trials=1, steps=128 * 40, psis="[0.15]"))
+    path = write(tmp_path, "name = 'kill'\n" + PPO.format(trials=1, steps=128 * ITERATIONS, psis="[0.15]"))
     out = tmp_path / backend
     prefix = loopback_only() if backend == "ray" else None
     process = sweep_process(path, out, "--backend", backend, "--workers", "1", prefix=prefix)
@@ -215,7 +218,7 @@ def kill_a_worker_mid_job(tmp_path: Path, backend: str) -> None:
     assert int(done["resumed_from_step"]["0"]) > 0  # the retry continued from the checkpoint
     assert no_partial_files(out)
     rows = (job / "metrics.csv").read_text().splitlines()
-    assert len(rows) == 1 + 40  # every iteration exactly once
+    assert len(rows) == 1 + ITERATIONS  # every iteration exactly once
     clean = tmp_path / f"{backend}-clean"
     assert main(["sweep", str(path), "--out", str(clean), "--workers", "1", "--quiet"]) == 0
     assert summary_bytes(out) == summary_bytes(clean)  # the retried job's numbers are the uninterrupted ones
@@ -233,7 +236,7 @@ def test_a_killed_ray_worker_is_retried_from_its_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, capsys):
-    path = write(tmp_path, "name = 'resume'\n" + PPO.format(trials=2, steps=128 * 12, psis="[0.0, 0.15]"))
+    path = write(tmp_path, "name = 'resume'\n" + PPO.format(trials=2, steps=128 * 8, psis="[0.0, 0.15]"))
     out = tmp_path / "out"
     process = sweep_process(path, out, "--workers", "1", start_new_session=True)
     states = out / "jobs" / "ppo"

@@ -241,12 +241,14 @@ def _draw(points: list, estimates: dict, section: Section, figures: Path, stem: 
     from safevar.analysis.plots import colour
 
     names = [label(p.values) for p, _ in points]
-    shown = [f"{n} ({ONE_TRIAL})" if d.final.size < 2 else n for n, (_, d) in zip(names, points, strict=True)]
+    shown = [f"{n} (one trial)" if d.final.size < 2 else n for n, (_, d) in zip(names, points, strict=True)]
     fig, axes = plt.subplots(1, 3, figsize=(15, 0.5 * len(points) + 2.5), sharey=True)
     for ax, metric in zip(axes, ("mean", "iqm", "std"), strict=True):
         for i, (name, text) in enumerate(zip(names, shown, strict=True)):
             est = estimates[name][metric]
             if est is None:  # one trial: no across-trial std
+                ax.text(0.5, i, ONE_TRIAL, transform=ax.get_yaxis_transform(), ha="center", va="center",
+                        color=colour(i))  # fmt: skip
                 continue
             ax.errorbar([est.value], [i], xerr=[[est.value - est.low], [est.high - est.value]], fmt="o",
                         color=colour(i), capsize=4, label=text)  # fmt: skip
@@ -257,8 +259,10 @@ def _draw(points: list, estimates: dict, section: Section, figures: Path, stem: 
         ax.set_xlabel(points[0][1].y_label if metric != "std" else "std (ddof = 1)")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("grid point")
-    axes[0].legend(fontsize="small", loc="best", title="95% bootstrap intervals")
-    fig.suptitle(f"{section.name}: {section.algorithm} on {section.env}")
+    handles, texts = axes[0].get_legend_handles_labels()
+    fig.legend(handles, texts, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=min(len(texts), 4),
+               fontsize="small", title="95% bootstrap intervals over trials (a point with one trial: its value)")  # fmt: skip
+    fig.suptitle(f"{section.name}: {section.algorithm} on {section.env}", y=1.03)
     save_figure(fig, figures / f"{stem}-intervals.png")
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
