@@ -135,9 +135,14 @@ def no_partial_files(out: Path) -> bool:
     return not [p for p in out.rglob("*") if p.name.endswith(".tmp") or ".partial-" in p.name]
 
 
+# a small Four Rooms (2 rooms, 6 free cells): the run directories' per-cell figures draw in a moment
+SMALL_MAP = 'env_kwargs = { layout = "wwwwww\\nwS wGw\\nw f fw\\nwwwwww" }'
+
+
 @pytest.mark.slow
 def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys):
-    path = write(tmp_path, TABULAR + PPO.format(trials=2, steps=256, psis="[0.15]"))  # 4 + 2 jobs
+    tabular = TABULAR.replace('algorithm = "safe-ac"\n', f'algorithm = "safe-ac"\n{SMALL_MAP}\n')
+    path = write(tmp_path, tabular + PPO.format(trials=2, steps=256, psis="[0.15]"))  # 4 + 2 jobs
     one = tmp_path / "one"
     assert main(["sweep", str(path), "--out", str(one), "--workers", "1", "--quiet"]) == 0
     two = tmp_path / "two"
