@@ -1,11 +1,14 @@
-"""``safevar report DIR [DIR ...]``: ``report.md`` and figures of finished sweeps, with honest statistics.
+"""``safevar report DIR [DIR ...]``: ``report.md`` and figures of finished runs, with honest statistics.
 
-For every experiment of every sweep directory: per grid point the mean and IQM of the trials' final scores with
+A ``DIR`` is a sweep directory (every experiment in it), a ``safevar train safe-ac|safe-oc|safe-ppo`` or
+``safevar reproduce fig1|oc|fig3`` directory (read by the algorithm that wrote it, :attr:`Algorithm.read_run`), or a
+``reproduce all`` directory (its ``fig1`` and ``oc``). For every experiment: per grid point the mean and IQM of the trials' final scores with
 stratified bootstrap 95% intervals, the across-trial std with its interval, and the within-policy std and CVaR of
 the test rollouts where the algorithm has them; then each point with psi > 0 against the point with psi = 0 and
 the same other values: the ratio of the stds, a Brown-Forsythe test of 'psi lowers the spread' and the
 probability of improvement. Figures (PNG, in ``OUT/report/``): interval estimates per point, learning curves with
-bootstrap bands, performance profiles. The statistics are :mod:`safevar.analysis.stats`'s.
+bootstrap bands, performance profiles. The statistics are :mod:`safevar.analysis.stats`'s. A point with one trial
+has its value but no interval, spread or test: those read "n/a (one trial)".
 """
 
 from __future__ import annotations
