@@ -155,3 +155,11 @@ def test_a_directory_that_holds_no_run_is_a_one_line_error(tmp_path, capsys):
     assert main(["report", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a sweep, train or reproduce directory" in err, err
+    broken = tmp_path / "broken"  # a train directory whose config.json lost its fields
+    broken.mkdir()
+    (broken / "config.json").write_text('{"algorithm": "safe-ac"}', encoding="utf-8")
+    np.savez(broken / "returns.npz", psi=np.zeros(1))
+    assert main(["report", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "is not the config of a safe-ac run" in err, err
+    assert sorted(p.name for p in broken.iterdir()) == ["config.json", "returns.npz"]  # nothing written

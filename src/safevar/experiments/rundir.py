@@ -159,9 +159,10 @@ def read_tabular_run(
             configs = [dict(c) for c in record["points"]]
         else:
             configs = [{**record["config"], "psi": psi} for psi in record["config"]["psi"]]
-        record["env"], record["env_kwargs"], record["test_episodes"]  # noqa: B018 - present, or KeyError
     except (KeyError, TypeError, ValueError):
-        raise ValueError(f"{path} is not the config of a {algorithm} run") from None
+        configs = []
+    if not configs or any(key not in record for key in ("env", "env_kwargs", "test_episodes")):
+        raise ValueError(f"{path} is not the config of a {algorithm} run")
     varying = [k for k in configs[0] if k != "psi" and any(c.get(k) != configs[0][k] for c in configs)]
     values = [{"psi": c["psi"], **{k: c[k] for k in varying}} for c in configs]
     with np.load(out / "returns.npz") as data:
