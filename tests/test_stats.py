@@ -84,3 +84,21 @@ def test_within_policy_std_and_cvar():
 def test_one_trial_is_an_error_not_a_number():
     with pytest.raises(ValueError, match="at least 2 trials"):
         stats.std_interval([1.0])
+
+
+def test_the_std_interval_is_recentred_on_the_estimate_and_covers_the_truth():
+    # Fig. 1-like spreads: the std across 50 trials of each of 100 episodes, averaged over the episodes. Resampled
+    # trials repeat, so every resampled std is smaller: the plain percentile interval ended just above the
+    # estimate (18.70 in [16.39, 18.85] on a real run). The bias-corrected one must hold the estimate well inside.
+    rng = np.random.default_rng(5)
+    curves = rng.normal(0.0, 16.0, size=(50, 100))
+    est = stats.std_interval(curves, reps=1000)
+    low_gap, high_gap = est.value - est.low, est.high - est.value
+    assert 0.5 < high_gap / low_gap < 2.0, est
+    # coverage of the true std for single columns of 20 trials (nominal 95%), over independent data sets
+    covered = 0
+    for k in range(200):
+        sample = np.random.default_rng(100 + k).normal(0.0, 3.0, size=20)
+        interval = stats.std_interval(sample, reps=400, seed=k)
+        covered += interval.low <= 3.0 <= interval.high
+    assert covered >= 170, covered  # >= 85%; the percentile bootstrap of a std under-covers at n = 20

@@ -13,8 +13,11 @@ Conventions:
   by a factor sqrt(50/49), 1%.)
 - A statistic of ``x[trials, K]`` that is a std is the std across trials of each column, averaged over the
   columns: for ``K`` episodes this is the paper's band width, for ``K = 1`` the plain std.
-- Intervals are percentile bootstrap intervals over trials (95% by default), from a seeded generator: the same
-  input and seed give the same interval.
+- Intervals are bias-corrected percentile bootstrap intervals over trials (Efron 1981; 95% by default), from a
+  seeded generator: the same input and seed give the same interval. The correction matters for spreads: a
+  resample repeats trials, so the resampled stds sit below the sample std (for the mean of many column stds the
+  plain percentile interval can end just above the point estimate); the bias-corrected percentiles recentre the
+  interval on the estimate. For a mean the correction is nil.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import statistics
 from collections.abc import Callable, Mapping
 
 import numpy as np
@@ -69,9 +73,16 @@ def _resample(x: NDArray[np.float64], reps: int, rng: np.random.Generator) -> ND
     return x[idx]
 
 
-def _interval(samples: NDArray[np.float64], confidence: float) -> tuple[float, float]:
-    tail = 100 * (1 - confidence) / 2
-    low, high = np.percentile(samples, [tail, 100 - tail])
+def _interval(samples: NDArray[np.float64], confidence: float, point: float) -> tuple[float, float]:
+    """The bias-corrected percentile interval: the percentiles ``Phi(2 z0 -+ z)`` of the bootstrap samples, with
+    ``z0 = Phi^-1(fraction of samples below the point estimate)`` and ``z = Phi^-1(1 - (1 - confidence) / 2)``;
+    ``z0 = 0`` gives the plain percentile interval."""
+    normal = statistics.NormalDist()
+    n = samples.size
+    below = (np.count_nonzero(samples < point) + 0.5 * np.count_nonzero(samples == point)) / n
+    z0 = normal.inv_cdf(min(max(below, 1 / (n + 1)), n / (n + 1)))
+    z = normal.inv_cdf(1 - (1 - confidence) / 2)
+    low, high = np.percentile(samples, [100 * normal.cdf(2 * z0 - z), 100 * normal.cdf(2 * z0 + z)])
     return float(low), float(high)
 
 
@@ -83,23 +94,34 @@ def bootstrap(
     confidence: float = CONFIDENCE,
     seed: int = 0,
 ) -> Estimate:
-    """Percentile bootstrap over trials of ``statistic``, a function of ``[..., trials, K]`` over its trials axis
+    """Bias-corrected percentile bootstrap over trials of ``statistic``, a function of ``[..., trials, K]`` over its trials axis
     (axis -2) that returns one value per leading index."""
     x = _trials(x)
     point = float(statistic(x[None])[0])
     samples = statistic(_resample(x, reps, np.random.default_rng(seed)))
-    return Estimate(point, *_interval(samples, confidence))
+    return Estimate(point, *_interval(samples, confidence, point))
 
 
 def _spread_stat(x: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.std(x, axis=-2, ddof=DDOF).mean(axis=-1)
 
 
+def _resampled_spreads(x: NDArray[np.float64], reps: int, rng: np.random.Generator) -> NDArray[np.float64]:
+    """:func:`spread` of ``reps`` resamples of ``x[trials, K]``, each scaled by ``sqrt(n / (n - 1))``: a resample
+    of ``n`` trials drawn with replacement has an expected sample variance ``(n - 1) / n`` times the data's (it
+    repeats trials), and without the factor every interval of a spread would sit low."""
+    n = x.shape[0]
+    return _spread_stat(_resample(x, reps, rng)) * math.sqrt(n / (n - 1))
+
+
 def std_interval(
     x: ArrayLike, *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
 ) -> Estimate:
     """The across-trial std of ``x[trials]`` or ``x[trials, K]`` (:func:`spread`) with a bootstrap interval."""
-    return bootstrap(x, _spread_stat, reps=reps, confidence=confidence, seed=seed)
+    x = _trials(x)
+    point = spread(x)
+    samples = _resampled_spreads(x, reps, np.random.default_rng(seed))
+    return Estimate(point, *_interval(samples, confidence, point))
 
 
 def std_ratio(
@@ -111,9 +133,9 @@ def std_ratio(
     rng = np.random.default_rng(seed)
     point = spread(y) / spread(x)
     with np.errstate(divide="ignore", invalid="ignore"):  # a resample of identical trials has std 0
-        samples = _spread_stat(_resample(y, reps, rng)) / _spread_stat(_resample(x, reps, rng))
+        samples = _resampled_spreads(y, reps, rng) / _resampled_spreads(x, reps, rng)
     samples = samples[np.isfinite(samples)]
-    return Estimate(float(point), *_interval(samples, confidence))
+    return Estimate(float(point), *_interval(samples, confidence, float(point)))
 
 
 @dataclasses.dataclass(frozen=True)
