@@ -148,9 +148,11 @@ def test_psi_positive_visits_frozen_less_at_comparable_return(four_rooms_runs):
 
 
 @pytest.mark.slow
-def test_safe_options_do_not_linger_next_to_the_goal(four_rooms_runs):
-    # With constant critic steps (critic_bias="keep") this run gives 12.8 times psi = 0's test visits next to the
-    # goal and a discounted return 2.7 below psi = 0's: the first visits' delta ~ 50 is the critics' initial zero.
+def test_safe_options_do_not_linger_anywhere(four_rooms_runs):
+    # Next to the goal, with constant critic steps (critic_bias="keep", temperature 0.1) this run gave 12.8 times
+    # psi = 0's test visits and a discounted return 2.7 below psi = 0's: the first visits' delta ~ 50 is the critics'
+    # initial zero. Over the whole map, with the former temperature 0.1 the largest linger ratio was 2.46 (1, 1) and
+    # the corner trapped 4 of 30 safe trials: their intra-option policies saturated before the values arrived.
     neutral, neutral_test = four_rooms_runs[0.0]
     safe, safe_test = four_rooms_runs[0.01]
     model = safe.model
@@ -160,6 +162,45 @@ def test_safe_options_do_not_linger_next_to_the_goal(four_rooms_runs):
     assert ratio.max() < 1.5
     gap = safe.discounted_returns[:, -100:].mean() - neutral.discounted_returns[:, -100:].mean()
     assert gap > -1.0
+    # Everywhere outside the frozen cells: an episode that enters a cell stays there (or comes back) at most 1.5 times
+    # as long as psi = 0's, exactly for the final options. The detour itself raises how many episodes enter the cells
+    # on the safe way (the reach), not this.
+    free = ~model.frozen & ~model.terminal
+    linger = []
+    for result in (neutral, safe):
+        per_trial = [safe_oc.cell_visits(model, *options) for options in
+                     zip(result.intra_policy, result.termination, result.option_policy, strict=True)]  # fmt: skip
+        visits, reach = sum(v for v, _ in per_trial), sum(r for _, r in per_trial)
+        linger.append(visits[free] / reach[free])
+    assert (linger[1] / linger[0]).max() < 1.5
+    corner = np.flatnonzero((model.cells == (1, 1)).all(axis=1))[0]
+    assert (safe_test.visits[:, corner] / 100 < 5).all()  # no trial trapped in the top-left corner
+
+
+def test_cell_visits_match_sampled_visits_and_hitting_probabilities():
+    model = build_model(SMALL, 0.2, "action", 2.0, 10.0)
+    result = safe_oc.train(safe_oc.Config(options=2, trials=1, episodes=30, seed=4, psi=0.01), model)
+    pi, beta, mu = result.intra_policy[0], result.termination[0], result.option_policy[0]
+    visits, reach = safe_oc.cell_visits(model, pi, beta, mu)
+    episodes = 20000
+    sampled = safe_oc.sample_rollouts(result, episodes).visits[0] / episodes
+    np.testing.assert_allclose(visits, sampled, rtol=0.05, atol=0.01)
+    # reach against the hitting probabilities of each state's pairs: h = 1 on them, h = P h elsewhere, 0 at the goal
+    aug = option_model.option_model(model, beta, mu)
+    P = np.einsum("za,zay->zy", option_model.flat_policy(pi), aug.P)
+    W = pi.shape[1]
+    for s in np.flatnonzero(~model.terminal):
+        target = np.zeros(P.shape[0], bool)
+        target[s * W : (s + 1) * W] = True
+        rest = ~target & ~aug.terminal
+        h = np.ones(P.shape[0])
+        h[aug.terminal] = 0.0
+        h[rest] = np.linalg.solve(
+            np.eye(rest.sum()) - P[np.ix_(rest, rest)], P[np.ix_(rest, target)].sum(axis=1)
+        )
+        assert reach[s] == pytest.approx(float(aug.start @ h), abs=1e-9)
+    assert (visits[~model.terminal] >= reach[~model.terminal] - 1e-9).all()
+    assert visits[model.terminal].sum() == 0 and reach[model.terminal].sum() == 0
 
 
 def test_unbiased_step_forgets_the_initial_value():

@@ -136,7 +136,9 @@ class Config:
         0.05, "step size of the policy over options kappa (softmax-kappa only); 0 freezes it"
     )
     temperature: float = arg(
-        0.1, "softmax temperature of the intra-option policies (> 0; Option-Critic: 0.01)"
+        1.0,
+        "softmax temperature of the intra-option policies (> 0; Option-Critic: 0.01): the actor's logit step is "
+        "lr_intra / temperature per unit of advantage",
     )
     policy_over_options: str = arg(
         "softmax-kappa",
@@ -734,3 +736,31 @@ def sample_rollouts(result: Result, episodes: int = 100, *, trajectory_start: in
         result.model, result.intra_policy, result.termination, result.option_policy, episodes, seed=config.seed,
         gamma=config.gamma, max_steps=config.max_steps, trajectory_start=trajectory_start,
     )  # fmt: skip
+
+
+def cell_visits(model: TabularModel, intra_policy, termination, option_policy) -> tuple[NDArray, NDArray]:
+    """``(visits [S], reach [S])`` of one trial's options, exactly: the expected visits per episode of each state, and
+    the probability that an episode enters it (both 0 for terminal states), without the time limit.
+
+    With ``G = (I - P)^-1`` on the live pairs ``z = (s, w)`` of :func:`option_model.option_model` and
+    ``n = start G`` their expected visits, the first entry into the pairs ``A`` of a state has the distribution
+    ``e`` with ``n_A = e G_AA`` (after entering at ``a`` the chain visits ``A`` ``G[a, A]`` times in expectation),
+    so ``reach = sum(n_A G_AA^-1)``; ``visits / reach`` is how long an episode that enters the state stays or
+    comes back there.
+    """
+    from safevar.tabular import option_model
+
+    S, W, _ = intra_policy.shape
+    aug = option_model.option_model(model, termination, option_policy)
+    P = np.einsum("za,zay->zy", option_model.flat_policy(intra_policy), aug.P)
+    live = np.flatnonzero(~aug.terminal)
+    G = np.linalg.inv(np.eye(live.size) - P[np.ix_(live, live)])
+    n = aug.start[live] @ G
+    pos = np.full(S * W, -1)
+    pos[live] = np.arange(live.size)
+    visits, reach = np.zeros(S), np.zeros(S)
+    for s in np.flatnonzero(~model.terminal):
+        k = pos[s * W + np.arange(W)]
+        visits[s] = n[k].sum()
+        reach[s] = np.linalg.solve(G[np.ix_(k, k)].T, n[k]).sum()
+    return visits, reach
