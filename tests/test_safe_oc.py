@@ -149,22 +149,18 @@ def test_psi_positive_visits_frozen_less_at_comparable_return(four_rooms_runs):
 
 @pytest.mark.slow
 def test_safe_options_do_not_linger_anywhere(four_rooms_runs):
-    # Next to the goal, with constant critic steps (critic_bias="keep", temperature 0.1) this run gave 12.8 times
-    # psi = 0's test visits and a discounted return 2.7 below psi = 0's: the first visits' delta ~ 50 is the critics'
-    # initial zero. Over the whole map, with the former temperature 0.1 the largest linger ratio was 2.46 (1, 1) and
-    # the corner trapped 4 of 30 safe trials: their intra-option policies saturated before the values arrived.
-    neutral, neutral_test = four_rooms_runs[0.0]
+    # Lingering: the expected visits of an episode that enters a cell, exactly for the final options, against
+    # psi = 0's, over every free cell. With constant critic steps (critic_bias="keep", temperature 0.1) this run gives
+    # 5.47 below the goal (12.8 times psi = 0's test visits next to it): the first visits' delta ~ 50 is the critics'
+    # initial zero. With unbiased steps at the former temperature 0.1, 2.39 in the top-left corner, which trapped 4 of
+    # the 30 safe trials: their intra-option policies saturated before the values arrived. The plain ratio of visits
+    # is no measure of lingering: the detour sends more episodes along the safe way (ideal deterministic policies give
+    # 21 times the visits at the left doorway and 1.7 at (8, 8) next to the goal, benchmarks/safe_oc_detour.py).
+    neutral, _ = four_rooms_runs[0.0]
     safe, safe_test = four_rooms_runs[0.01]
     model = safe.model
-    goal = np.flatnonzero(model.terminal)[0]
-    near = (np.abs(model.cells - model.cells[goal]).sum(axis=1) <= 2) & ~model.terminal
-    ratio = safe_test.visits.sum(axis=0)[near] / np.maximum(neutral_test.visits.sum(axis=0)[near], 1)
-    assert ratio.max() < 1.5
     gap = safe.discounted_returns[:, -100:].mean() - neutral.discounted_returns[:, -100:].mean()
     assert gap > -1.0
-    # Everywhere outside the frozen cells: an episode that enters a cell stays there (or comes back) at most 1.5 times
-    # as long as psi = 0's, exactly for the final options. The detour itself raises how many episodes enter the cells
-    # on the safe way (the reach), not this.
     free = ~model.frozen & ~model.terminal
     linger = []
     for result in (neutral, safe):

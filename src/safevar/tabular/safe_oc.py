@@ -33,19 +33,42 @@ Critics (one step, updated every transition ``s, w, a -> r, s'``):
   ``lr (1 - lr)^(n - k) / o_n``, and no weight on its initial value; the variance critic takes no sample on a
   pair's first visit (``Q_U(s, w, a)`` holds no target yet, so that ``delta`` is the initial value). The fixed
   points are those of constant steps (``o_n -> 1``), for any map and any initial tables; only the transient goes.
-  The alternatives fail by measurement (``safevar reproduce oc``): ``keep`` leaves the hot spot (8 times psi = 0's
-  test visits below the goal, discounted return 37.9 against 41.0); ``correct-variance`` (constant steps, the
-  variance critic's TD error from ``Q / o_n``) keeps psi = 0 bit for bit but still lets the safe options linger at
-  the left doorway (6.6 times) and visit the frozen cells more (0.127); ``unbiased-values`` (unbiased steps for
-  ``Q_U`` and ``Q_Omega`` only, ``sigma`` keeps its constant step from zero) has no hot spot next to the goal
-  either (largest ratio 1.69) but learns the frozen cells' variance later and visits them more (0.127). Not
-  measured, by the argument above: a warm-up or ``1/n`` steps for ``sigma`` alone leave ``Q_U``'s own bias in
-  ``delta`` (and ``1/n`` keeps the first large samples' weight for good, where constant steps forget them). Not
-  fixed: a penalised option can stay where its values were never learned (the top-left corner in 16 of 100 trials
-  at psi 0.01, 2 of 100 at psi 0): before the value front arrives, ``U`` is steep there, slips between cells of
-  very different ``U`` are real variance of the current critic's target, and the penalty keeps the option away.
+  The alternatives fail by measurement (``safevar reproduce oc``, at the former temperature 0.1): ``keep`` leaves
+  the hot spot (8 times psi = 0's test visits below the goal, discounted return 37.9 against 41.0);
+  ``correct-variance`` (constant steps, the variance critic's TD error from ``Q / o_n``) keeps psi = 0 bit for bit
+  but still lets the safe options linger at the left doorway (6.6 times) and visit the frozen cells more (0.127);
+  ``unbiased-values`` (unbiased steps for ``Q_U`` and ``Q_Omega`` only, ``sigma`` keeps its constant step from zero)
+  has no hot spot next to the goal either (largest ratio 1.69) but learns the frozen cells' variance later and visits
+  them more (0.127). At temperature 1, ``keep`` still visits the frozen cells more (0.132 against 0.069, std of the
+  discounted return 11.40 against 8.14). Not measured, by the argument above: a warm-up or ``1/n`` steps for
+  ``sigma`` alone leave ``Q_U``'s own bias in ``delta`` (and ``1/n`` keeps the first large samples' weight for good,
+  where constant steps forget them).
 - ``V(s) = sum_w mu(w|s) Q_Omega(s, w)`` with the learned policy over options (``softmax-kappa``, the paper's eq. 7),
   and ``V(s) = max_w Q_Omega(s, w)`` with the original Option-Critic's ``softmax-q`` / ``egreedy-q`` (as its code).
+
+Actor speed (``temperature``). The intra-option step is taken in the logits ``theta / temperature`` (below), so one
+unit of advantage moves a logit by ``lr_intra / temperature``. The goal pays 50 and advantages of a few units are
+common, so at the former default 0.1 (a logit step of 1.0 per unit) an update or two make an option nearly
+deterministic, and an action it stops taking keeps the ``Q_U`` of the last time it was taken. That trapped safe
+trials in the top-left corner, the farthest cell from the goal (measured, ``temperature=0.1``, psi 0.01, 30 trials,
+seed 0: 4 trapped trials, 1 at psi 0; 16 and 2 of 100): in the top-left room the options were on average 65% greedy
+after 50 episodes, while ``Q_Omega`` there was below 1, and 90% at episode 1000 (``Q_Omega`` 4.0 in the trapped
+trials, 9.6 in the others). At the end every option of the trapped trials pushed into the corner's walls
+(``pi > 0.99``), with ``Q_U`` 5.75 for that action and 0.53 for the others, left from when values there were near
+zero. It is not ``sigma = 0`` on unvisited pairs making them look safe: every pair of the corner had over 100
+updates. Nor could the terminations (``beta`` 0.74 there) or the policy over options lead out, since all four
+options did the same. psi > 0 makes it more common because, before the values arrive, the only signal in the far
+room is ``-psi (sigma - sigma_Omega)``, which favours pushing into walls (small ``delta^2``) and saturates the
+policies there. Temperature 1 (a logit step of 0.1 per unit, the same order as the policy over options'
+``lr_kappa / option_temperature`` = 0.05; the authors' later Safe AC, VPAC, also uses temperature 1) keeps the
+actor slower than the critics, the two-timescale condition of actor-critic convergence, so the options still try the
+other actions when the values arrive. psi = 0 gains too (29.0 steps an episode at 0.1, 22.2 at 1; discounted return
+40.83 and 42.59). Nothing in this depends on the map. Measured (30 trials; temperatures 0.05 to 4 with seed 0, and
+0.1, 1, 2 and 3 with seed 1): no trapped trial from 0.5 up; at 2 the safe options linger next to the frozen cells
+(1.79 times psi = 0's visits per entering episode at (5, 5), seed 0, 100 trials), and at 3 and 4 they visit the
+frozen cells more (0.101 at 3 with seed 1, 0.095 at 4). Lingering is measured with :func:`cell_visits`: the
+expected visits of an episode that enters a cell. The plain ratio of visits also counts
+the detour, i.e. the episodes that the safe options send along the safe way.
 
 Actors (in this order, after the critics):
 
@@ -75,12 +98,13 @@ state ends the bootstrap; the time limit (``max_steps``) truncates: its last tar
 Defaults: the Option-Critic tabular four-rooms settings where they work here (4 options, gamma 0.99, lr_term 0.25,
 all tables start at zero, 100 trials), the unbiased critic steps above, and these changes, chosen by small sweeps
 (40 trials each) so that psi = 0 learns the task and the paper's effect shows in a run of seconds: lr_critic 0.25
-instead of 0.5, lr_intra 0.1 instead of 0.25 and temperature 0.1 instead of 0.01 (with the frozen cells' N(0, 8^2)
-rewards, lr 0.5 and temperature 0.01 make the greedy intra-option policies chase reward noise), lr_sigma 0.05
-(chosen with constant steps: 0.1 avoided the frozen cells more but made the safe options dither next to the goal),
-lr_kappa 0.05 and option_temperature 1 for the policy over options, 2000 episodes (at 500, psi = 0 still takes ~65
-steps an episode; at 2000, 29-31), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales
-the penalty past the goal's value: measured here, the agent then rarely reaches the goal).
+instead of 0.5, lr_intra 0.1 instead of 0.25 and temperature 1 instead of 0.01 (with the frozen cells' N(0, 8^2)
+rewards, lr 0.5 and temperature 0.01 make the greedy intra-option policies chase reward noise; 1 rather than the
+earlier 0.1, see "Actor speed" above), lr_sigma 0.05 (chosen with constant steps: 0.1 avoided the frozen cells
+more but made the safe options dither next to the goal), lr_kappa 0.05 and option_temperature 1 for the policy over
+options, 2000 episodes (at 500, psi = 0 still took ~65 steps an episode at temperature 0.1; at 2000, 29-31; at
+temperature 1, 21-22), the intra-option baseline on, and psi = 0.01 as the safe setting (psi = 0.1 scales the penalty
+past the goal's value: measured here, the agent then rarely reaches the goal).
 
 Each trial has its own random stream (:mod:`safevar.tabular.sampling`); all trials run as parallel threads of one
 compiled kernel and the same config and seed give the same arrays bit for bit. :func:`train_reference` is the same
