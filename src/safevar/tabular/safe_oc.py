@@ -40,7 +40,8 @@ Critics (one step, updated every transition ``s, w, a -> r, s'``):
   ``unbiased-values`` (unbiased steps for ``Q_U`` and ``Q_Omega`` only, ``sigma`` keeps its constant step from zero)
   has no hot spot next to the goal either (largest ratio 1.69) but learns the frozen cells' variance later and visits
   them more (0.127). At temperature 1, ``keep`` still visits the frozen cells more (0.132 against 0.069, std of the
-  discounted return 11.40 against 8.14). Not measured, by the argument above: a warm-up or ``1/n`` steps for
+  discounted return 11.40 against 8.14) and lingers down the left wall (2.24 times psi = 0's visits per entering
+  episode at (2, 1)). Not measured, by the argument above: a warm-up or ``1/n`` steps for
   ``sigma`` alone leave ``Q_U``'s own bias in ``delta`` (and ``1/n`` keeps the first large samples' weight for good,
   where constant steps forget them).
 - ``V(s) = sum_w mu(w|s) Q_Omega(s, w)`` with the learned policy over options (``softmax-kappa``, the paper's eq. 7),
