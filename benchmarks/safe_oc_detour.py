@@ -60,6 +60,10 @@ def main() -> None:
           f"episode length {neutral.sum():.1f} and {safe.sum():.1f}")  # fmt: skip
     for k in np.argsort(-ratio)[:5]:
         print(f"  {tuple(int(x) for x in cells[k])}: {ratio[k]:.2f} times the risk-neutral visits")
+    goal = model.cells[np.flatnonzero(model.terminal)[0]]
+    near = np.abs(cells - goal).sum(axis=1) <= 2
+    k = np.flatnonzero(near)[np.argmax(ratio[near])]
+    print(f"within distance 2 of the goal: {ratio[k]:.2f} at {tuple(int(x) for x in cells[k])}")
 
 
 if __name__ == "__main__":
