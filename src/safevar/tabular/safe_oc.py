@@ -24,7 +24,7 @@ Critics (one step, updated every transition ``s, w, a -> r, s'``):
   after one visit ``sigma = lr_sigma * 50^2 = 125`` and ``Q_U = lr_critic * 50 = 12.5``. With ``psi > 0`` the
   intra-option step of that first visit is ``-psi (sigma - sigma_Omega) < 0`` (``Q_U - Q_Omega`` is 0 then), so the
   action that reached the goal is dropped and never re-estimated. Measured (``benchmarks/safe_oc_diagnosis.py``,
-  ``critic_bias="keep"``): at the end of 2000 episodes, in 55% of the (trial, option) pairs the goal action of the
+  ``critic_bias="keep"``, the former temperature 0.1): at the end of 2000 episodes, in 55% of the (trial, option) pairs the goal action of the
   cell below the goal has ``Q_U`` exactly 12.5: one visit, never repeated (52% above; 18-20% with psi = 0), the options there dither (exact
   ``Var[G]`` 47 against 0.8 for the options learned with the default) and the policy-weighted learned ``sigma`` is
   68, its largest entry 210. The default, ``unbiased-steps``, steps every critic entry by ``lr / o_n`` with
