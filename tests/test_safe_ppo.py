@@ -229,7 +229,7 @@ def test_checkpoint_resume_evaluate_round_trip(tmp_path, env):
         assert torch.equal(final[part]["mean"], reference[part]["mean"])
         assert torch.equal(final[part]["var"], reference[part]["var"])
     _, _, rms = policy_from_checkpoint(final)
-    np.testing.assert_array_equal(rms.mean, final["obs_rms"]["mean"].numpy())
+    np.testing.assert_array_equal(rms.mean[0], final["obs_rms"]["mean"].numpy())
     returns = evaluate(final, episodes=5, num_envs=2)
     assert returns.shape == (5,) and np.all(np.isfinite(returns))
     np.testing.assert_array_equal(returns, evaluate(final, episodes=5, num_envs=2))  # seeded evaluation

@@ -1,18 +1,22 @@
 """Safe PPO: clipped PPO whose policy advantage is penalised by a direct estimate of the return variance.
 
-One module, top to bottom: config, running statistics, networks, environments, advantages, the training loop,
-the update, checkpoints and evaluation. Importable: ``train(Config(...)) -> Result``; the command line lives
-in :mod:`safevar.experiments.safe_ppo_run`.
+The algorithm reads top to bottom: config, networks, advantages, the training loop (rollout, critics, update),
+evaluation. ``train(Config(...)) -> Result`` trains one trial; ``train_batch([configs]) -> [Result]`` trains K trials
+(configs differing only in ``psi`` and ``seed``) in one process, every network with a leading trial axis; a single
+trial is a batch of one, through the same code. The shared parts live beside it: batched networks and Adam
+(:mod:`.networks`), normalisers (:mod:`.normalise`), environments and their snapshots (:mod:`.envs`),
+checkpoints and run folders (:mod:`.checkpoint`), evaluation (:mod:`.evaluation`). The command line is in
+:mod:`safevar.experiments.safe_ppo_run`.
 
 The algorithm (paper eq. 1-3 and its appendix; Sherstan et al. 2018 for the direct variance estimate)
 ---------------------------------------------------------------------------------------------------
 * A Gaussian policy with a state-independent log-std, a value critic ``V(s)`` and a separate variance critic
-  ``sigma(s) = softplus(f(s)) >= 0``; 64-64 tanh MLPs with orthogonal init, as in CleanRL's
+  ``sigma(s) = softplus(f(s)) >= 0``; tanh MLPs (64-64 by default) with orthogonal init, as in CleanRL's
   ``ppo_continuous_action.py`` and "The 37 implementation details of PPO".
 * Value critic: GAE(``gae_lambda``) advantages ``A_V`` and lambda-returns from the (normalised) rewards
   (:func:`safevar.maths.gae`).
 * Variance critic: its per-step reward is ``delta_t^2`` with ``delta_t = r_t + gamma V(S_{t+1}) - V(S_t)`` the
-  one-step TD error of the value critic (same normalised reward, same bootstrap rules), and its discount is
+  one-step TD error of the value critic (same reward, same bootstrap rules), and its discount is
   ``gamma_bar = (gamma * variance_lambda)^2`` (:func:`safevar.maths.gamma_bar`). **The lambda inside
   gamma_bar is ``variance_lambda``** (default 1, so ``gamma_bar = gamma^2`` and sigma targets the variance of
   the discounted return, as in the authors' Safe PPO); it is *not* the GAE lambda. The variance advantage
@@ -20,7 +24,7 @@ The algorithm (paper eq. 1-3 and its appendix; Sherstan et al. 2018 for the dire
   (:func:`safevar.maths.variance_gae`), and sigma is regressed on the variance lambda-return ``A_sigma +
   sigma(S_t)``.
 * Policy advantage ``A = A_V - psi * A_sigma``; clipped surrogate on ``A``. With ``psi = 0`` the advantage is
-  ``A_V`` exactly; the variance critic has its own Adam parameter group and its own gradient clipping and is
+  ``A_V`` exactly; the variance critic has its own parameter buffer, Adam moments and gradient clipping and is
   initialised after the agent, so the actor and value critic follow exactly plain PPO
   (``tests/test_safe_ppo.py`` checks the parameters bit for bit).
 * Time limits are truncations: at a truncated step the value and the variance are bootstrapped from the final
@@ -29,28 +33,36 @@ The algorithm (paper eq. 1-3 and its appendix; Sherstan et al. 2018 for the dire
 
 Where normalisation happens, and the scale of psi
 -------------------------------------------------
-1. Observations: a running mean / std (:class:`RunningMeanStd`, updated with every observation the envs
-   return, the reset ones included), then clipped to ``[-clip_obs, clip_obs]``. Final observations of
-   truncated episodes are normalised with the same statistics but do not update them.
-2. Rewards: divided by the running std of the per-env discounted return (reset when an episode ends), then
-   clipped to ``[-clip_reward, clip_reward]``. Both critics, ``delta_t`` and therefore ``A_V``, ``sigma`` and
-   ``A_sigma`` live in this normalised reward scale: **psi is expressed in normalised-reward units**
-   (``A_sigma`` is in squared normalised-reward units). With ``norm_reward=False`` it is the raw reward scale.
+1. Observations: a running mean / std per trial (:class:`~.normalise.RunningMeanStd`, updated with every
+   observation the trial's envs return, the reset ones included), then clipped to ``[-clip_obs, clip_obs]``.
+   Final observations of truncated episodes are normalised with the same statistics but do not update them.
+2. Rewards: first multiplied by ``reward_scale`` (default 1); then, with ``norm_reward`` (default on), divided by
+   the running std of the trial's per-env discounted return (reset when an episode ends) and clipped to
+   ``[-clip_reward, clip_reward]``. Both critics, ``delta_t`` and therefore ``A_V``, ``sigma`` and ``A_sigma``
+   live in this reward scale, and so does psi (``A_sigma`` is in squared reward units):
+   * default (``norm_reward=True``): **psi is in normalised-reward units**, rewards of roughly unit discounted-
+     return std; the same psi means a similar trade-off on any environment, but it is not the paper's psi;
+   * the paper's convention (``preset("paper")``: ``reward_scale=0.01``, ``norm_reward=False``): **psi is in
+     units of (0.01 x raw reward)**, the authors' penalty (psi 0.15 HalfCheetah, 0.2 Hopper, 0.15 Walker2d).
 3. Advantages: the combined ``A_V - psi * A_sigma`` is normalised to zero mean / unit std per minibatch
    (``norm_adv``), *after* the penalty is applied, so psi sets the trade-off, not the step size.
-Episodic returns in metrics, summaries and evaluations are always raw (unnormalised, undiscounted) returns.
+Episodic returns in metrics, summaries and evaluations are always raw (unscaled, undiscounted) returns.
 
-Reproducibility and resume
---------------------------
-Torch (network init), the action noise, the minibatch shuffling and the environments are all seeded from
-``config.seed``; on CPU with the same thread count the same config gives bit-identical results. A checkpoint
-(``checkpoint.pt``, plain tensors and dicts, loaded with ``torch.load(weights_only=True)``) holds the
-networks, the optimisers, both normalisers, every RNG state, the current observations, the episode counters
-and the state of each environment, so ``resume=True`` continues exactly where it stopped and finishes with
-the same result as an uninterrupted run. **Exception:** the state of an environment is restored only for
-MuJoCo environments (qpos, qvel, act, ctrl, warm start, time) and for environments whose unwrapped ``state``
-attribute is an array (classic control); any other environment is reset on resume, so the episodes in
-progress restart and the run is no longer bit-identical.
+Trials, reproducibility and resume
+----------------------------------
+Each trial has its own networks, Adam moments and step counter, gradient-norm clipping, advantage normalisation,
+normalisers, random generators (network init from ``torch.Generator().manual_seed(seed)``; action noise and
+minibatch order from ``numpy.random.SeedSequence(seed)``) and envs (trial k's env i seeded ``seed + i``). Nothing
+mixes trials, so with ``torch_threads=1`` trial k of a batch gives the same numbers, bit for bit, as the same
+(psi, seed) trained alone (``tests/test_deep_batch.py``); the same config gives bit-identical results on CPU.
+Each trial writes a complete checkpoint (``checkpoint.pt`` in its folder: plain tensors and dicts, loaded with
+``torch.load(weights_only=True)``): networks, optimiser moments, both normalisers, every random state, the current
+observations, the episode counters and the state of each env, so ``resume=True`` continues exactly where it
+stopped and finishes with the same result as an uninterrupted run. All trials of a batch are written at the same
+iteration; if a kill lands between two of those writes, resume first brings the lagging trials up to the others
+(trials are independent, so this gives the same numbers). **Exception:** the state of an environment is restored
+only for MuJoCo and classic-control environments (:mod:`.envs`); any other environment is reset on resume, so the
+episodes in progress restart and the run is no longer bit-identical.
 """
 
 from __future__ import annotations
@@ -58,8 +70,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -69,12 +80,41 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict, config_to_dict
-from safevar.io import atomic_open, write_csv, write_json
+from safevar.deep import checkpoint as ckpt_io
+from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
+from safevar.deep.envs import Snapshot, get_snapshots, make_env, set_snapshots, trial_seeds
+from safevar.deep.envs import make_vector_env as _make_vector_env
+from safevar.deep.evaluation import episode_quotas, fresh_episode_returns
+from safevar.deep.networks import BatchedAdam, ParameterBuffer, clip_grad_norm_per_trial, mlp, pad_rows
+from safevar.deep.normalise import RunningMeanStd, normalise_obs
 from safevar.maths import gae, gamma_bar, td_error, variance_gae
 
+__all__ = [
+    "CHECKPOINT_NAME",
+    "METRICS",
+    "PRESETS",
+    "SCORE_WINDOW",
+    "Agent",
+    "Config",
+    "Result",
+    "RunningMeanStd",
+    "Snapshot",
+    "VarianceCritic",
+    "compute_advantages",
+    "evaluate",
+    "explained_variance",
+    "load_checkpoint",
+    "make_env",
+    "make_vector_env",
+    "normalise_obs",
+    "policy_from_checkpoint",
+    "preset",
+    "train",
+    "train_batch",
+]
+
 CHECKPOINT_FORMAT = "safevar.safe_ppo"
-CHECKPOINT_VERSION = 1
-CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_VERSION = 2  # version 1 (single-trial nn.Module layout, same tensor names) can still be evaluated
 SCORE_WINDOW = 100  # the score is the mean return of the last 100 training episodes
 
 
@@ -84,10 +124,10 @@ class Config:
     env: str = arg("HalfCheetah-v5", "Gymnasium environment id; it must have a Box action space")
     total_steps: int = arg(1_000_000, "environment steps to train for, summed over the parallel envs")
     psi: float = arg(
-        0.0, "variance penalty: the policy advantage is A_V - psi * A_sigma (normalised-reward units)"
+        0.0, "variance penalty: the policy advantage is A_V - psi * A_sigma (in the critics' reward units)"
     )
     seed: int = arg(
-        1, "seed of torch, the action noise, the minibatch order and the envs (env i gets seed + i)"
+        1, "seed of the network init, the action noise, the minibatch order and the envs (env i: seed + i)"
     )
     num_envs: int = arg(8, "parallel environments in the Gymnasium vector env")
     num_steps: int = arg(256, "steps per env per rollout; the batch is num_envs * num_steps")
@@ -113,6 +153,9 @@ class Config:
         True, "train the variance critic (required when psi > 0; off gives plain PPO)"
     )
     norm_obs: bool = arg(True, "normalise observations with running statistics (saved in the checkpoint)")
+    reward_scale: float = arg(
+        1.0, "multiply every reward by this before any normalisation (the paper's convention: 0.01)"
+    )
     norm_reward: bool = arg(True, "scale rewards by the running std of the discounted return")
     clip_obs: float = arg(10.0, "clip normalised observations to [-clip_obs, clip_obs]")
     clip_reward: float = arg(10.0, "clip normalised rewards to [-clip_reward, clip_reward]")
@@ -150,6 +193,10 @@ class Config:
         check(
             self.variance_critic or self.psi == 0, "psi > 0 needs the variance critic (variance_critic=true)"
         )
+        check(
+            self.reward_scale > 0 and math.isfinite(self.reward_scale),
+            f"reward_scale must be a finite number > 0, got {self.reward_scale}",
+        )
         check(self.clip_obs > 0 and self.clip_reward > 0, "clip_obs and clip_reward must be > 0")
         check(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
         check(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
@@ -167,6 +214,33 @@ class Config:
         return max(1, self.total_steps // self.batch_size)
 
 
+PRESETS: dict[str, dict[str, Any]] = {
+    # CleanRL's ppo_continuous_action settings plus the variance critic: psi in normalised-reward units.
+    "default": {},
+    # The authors' Safe PPO (REFERENCE.md): rewards x 0.01, no return normalisation, 256-wide networks, 5 epochs,
+    # 8 envs x 2048 steps; psi in units of 0.01 x raw reward. Their minibatch size is not recorded: 32 minibatches
+    # (512 samples) are kept from the default.
+    "paper": {
+        "reward_scale": 0.01,
+        "norm_reward": False,
+        "hidden_size": 256,
+        "update_epochs": 5,
+        "num_envs": 8,
+        "num_steps": 2048,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "clip_coef": 0.2,
+    },
+}
+
+
+def preset(name: str, **changes: Any) -> Config:
+    """The named preset (``"default"`` or ``"paper"``) with ``changes`` on top."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown Safe PPO preset {name!r}; choose from {', '.join(PRESETS)}")
+    return Config(**{**PRESETS[name], **changes})
+
+
 METRICS = (
     "iteration",
     "global_step",
@@ -182,7 +256,7 @@ METRICS = (
     "explained_variance_value",
     "explained_variance_sigma",
     "learning_rate",
-    "steps_per_second",
+    "steps_per_second",  # this trial's steps over the iteration's wall-clock time (the whole batch's)
 )
 
 
@@ -205,172 +279,53 @@ class Result:
         return float(np.mean(tail)) if tail.size else float("nan")
 
 
-# ---------------------------------------------------------------------------------------------- running stats
-class RunningMeanStd:
-    """Running mean and variance of batches (Chan et al.'s parallel update), in float64."""
-
-    def __init__(self, shape: tuple[int, ...] = (), epsilon: float = 1e-4) -> None:
-        self.mean = np.zeros(shape, np.float64)
-        self.var = np.ones(shape, np.float64)
-        self.count = epsilon
-
-    def update(self, batch: np.ndarray) -> None:
-        batch_mean = batch.mean(axis=0)
-        batch_var = batch.var(axis=0)
-        batch_count = batch.shape[0]
-        delta = batch_mean - self.mean
-        total = self.count + batch_count
-        self.mean = np.asarray(self.mean + delta * batch_count / total)
-        m2 = self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
-        self.var = np.asarray(m2 / total)
-        self.count = total
-
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "mean": torch.from_numpy(np.array(self.mean, np.float64)),
-            "var": torch.from_numpy(np.array(self.var, np.float64)),
-            "count": float(self.count),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        mean = state["mean"].numpy().astype(np.float64)
-        if mean.shape != self.mean.shape:
-            raise ValueError(f"normalisation statistics have shape {mean.shape}, expected {self.mean.shape}")
-        self.mean, self.var, self.count = mean, state["var"].numpy().astype(np.float64), float(state["count"])
-
-
-def normalise_obs(obs: np.ndarray, rms: RunningMeanStd | None, clip: float) -> np.ndarray:
-    if rms is None:
-        return obs.astype(np.float32)
-    return np.clip((obs - rms.mean) / np.sqrt(rms.var + 1e-8), -clip, clip).astype(np.float32)
-
-
-# --------------------------------------------------------------------------------------------------- networks
-def _layer(n_in: int, n_out: int, gain: float) -> nn.Linear:
-    layer = nn.Linear(n_in, n_out)
-    nn.init.orthogonal_(layer.weight, gain)
-    nn.init.constant_(layer.bias, 0.0)
-    return layer
-
-
-def mlp(n_in: int, n_out: int, hidden: int, out_gain: float) -> nn.Sequential:
-    return nn.Sequential(
-        _layer(n_in, hidden, math.sqrt(2)),
-        nn.Tanh(),
-        _layer(hidden, hidden, math.sqrt(2)),
-        nn.Tanh(),
-        _layer(hidden, n_out, out_gain),
+def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
+    """The config's vector env (``num_envs`` copies, by default ``config.num_envs``)."""
+    return _make_vector_env(
+        config.env,
+        config.num_envs if num_envs is None else num_envs,
+        max_episode_steps=config.max_episode_steps,
+        async_envs=config.async_envs,
     )
 
 
+# --------------------------------------------------------------------------------------------------- networks
 class Agent(nn.Module):
-    """Gaussian policy (state-independent log-std) and value critic: the networks of plain PPO."""
+    """Gaussian policy (state-independent log-std) and value critic of K trials: the networks of plain PPO."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int) -> None:
+    def __init__(
+        self, generators: Sequence[torch.Generator], obs_dim: int, act_dim: int, hidden: int
+    ) -> None:
         super().__init__()
-        self.critic = mlp(obs_dim, 1, hidden, 1.0)
-        self.actor_mean = mlp(obs_dim, act_dim, hidden, 0.01)
-        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        self.critic = mlp(generators, obs_dim, 1, hidden, 1.0)
+        self.actor_mean = mlp(generators, obs_dim, act_dim, hidden, 0.01)
+        self.actor_logstd = nn.Parameter(torch.zeros(len(generators), 1, act_dim))
 
     def value(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[K, n, obs_dim] -> [K, n]``."""
         return self.critic(obs).squeeze(-1)
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``log pi(a | s)``, ``[K, n]``."""
         mean = self.actor_mean(obs)
         logstd = self.actor_logstd.expand_as(mean)
         z = (actions - mean) * torch.exp(-logstd)
         return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
 
     def entropy(self) -> torch.Tensor:
-        return (self.actor_logstd + 0.5 * (1.0 + math.log(2 * math.pi))).sum()
+        """``[K]``."""
+        return (self.actor_logstd + 0.5 * (1.0 + math.log(2 * math.pi))).sum((1, 2))
 
 
 class VarianceCritic(nn.Module):
     """``sigma(s) = softplus(f(s)) >= 0``: the direct estimate of the variance of the return from ``s``."""
 
-    def __init__(self, obs_dim: int, hidden: int) -> None:
+    def __init__(self, generators: Sequence[torch.Generator], obs_dim: int, hidden: int) -> None:
         super().__init__()
-        self.body = mlp(obs_dim, 1, hidden, 1.0)
+        self.body = mlp(generators, obs_dim, 1, hidden, 1.0)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return nn.functional.softplus(self.body(obs)).squeeze(-1)
-
-
-# ----------------------------------------------------------------------------------------------- environments
-class Snapshot(gym.Wrapper):
-    """Reads and writes the state of the wrapped env, so that a resumed run continues the same episodes."""
-
-    def _time_limit(self) -> gym.wrappers.TimeLimit | None:
-        env = self.env
-        while isinstance(env, gym.Wrapper):
-            if isinstance(env, gym.wrappers.TimeLimit):
-                return env
-            env = env.env
-        return None
-
-    def get_snapshot(self) -> dict[str, Any]:
-        base = self.env.unwrapped
-        out: dict[str, Any] = {"np_random": base.np_random.bit_generator.state, "kind": "none"}
-        limit = self._time_limit()
-        if limit is not None:
-            out["elapsed_steps"] = int(limit._elapsed_steps or 0)
-        data = getattr(base, "data", None)
-        if data is not None and hasattr(data, "qpos"):
-            out["kind"] = "mujoco"
-            for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart"):
-                out[name] = torch.from_numpy(np.array(getattr(data, name), np.float64))
-            out["time"] = float(data.time)
-        elif isinstance(getattr(base, "state", None), np.ndarray | tuple | list):
-            out["kind"] = "state"
-            out["state"] = torch.from_numpy(np.array(base.state, np.float64))
-        return out
-
-    def set_snapshot(self, snap: dict[str, Any]) -> bool:
-        """Restore a snapshot; False if this env's state cannot be restored (it then starts afresh)."""
-        base = self.env.unwrapped
-        if snap["kind"] == "none":
-            return False
-        base.np_random.bit_generator.state = snap["np_random"]
-        limit = self._time_limit()
-        if limit is not None and "elapsed_steps" in snap:
-            limit._elapsed_steps = snap["elapsed_steps"]
-        if snap["kind"] == "mujoco":
-            for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart"):
-                getattr(base.data, name)[:] = snap[name].numpy()
-            base.data.time = snap["time"]
-        else:
-            base.state = snap["state"].numpy().copy()
-        return True
-
-
-def make_env(env_id: str, max_episode_steps: int = 0) -> gym.Env:
-    kwargs: dict[str, Any] = {"disable_env_checker": True}
-    if max_episode_steps:
-        kwargs["max_episode_steps"] = max_episode_steps
-    return Snapshot(gym.make(env_id, **kwargs))
-
-
-def _env_factory(env_id: str, max_episode_steps: int) -> Callable[[], gym.Env]:
-    return lambda: make_env(env_id, max_episode_steps)
-
-
-def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
-    n = config.num_envs if num_envs is None else num_envs
-    fns = [_env_factory(config.env, config.max_episode_steps) for _ in range(n)]
-    cls = gym.vector.AsyncVectorEnv if config.async_envs else gym.vector.SyncVectorEnv
-    try:
-        envs = cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    except gym.error.Error as exc:
-        raise ValueError(f"cannot make environment {config.env!r}: {exc}") from None
-    if not isinstance(envs.single_action_space, gym.spaces.Box):
-        envs.close()
-        raise ValueError(
-            f"{config.env} has a {type(envs.single_action_space).__name__} action space; Safe PPO needs Box"
-        )
-    if not isinstance(envs.single_observation_space, gym.spaces.Box):
-        envs.close()
-        raise ValueError(f"{config.env} has a non-Box observation space; Safe PPO needs a flat Box")
-    return envs
 
 
 # ------------------------------------------------------------------------------------------------- advantages
@@ -386,20 +341,21 @@ def compute_advantages(
     gamma: float,
     gae_lambda: float,
     variance_lambda: float,
-    psi: float,
+    psi: float | np.ndarray,
 ) -> dict[str, np.ndarray]:
     """Advantages and critic targets of one rollout, from the shared maths.
 
     Args:
-        rewards, terminated, truncated: ``[T, N]`` (normalised) rewards and end flags of each step.
-        values, sigmas: ``[T + 1, N]`` critic outputs on ``S_0 .. S_T`` (``S_T`` bootstraps the rollout's
+        rewards, terminated, truncated: ``[T, ...]`` (normalised) rewards and end flags of each step.
+        values, sigmas: ``[T + 1, ...]`` critic outputs on ``S_0 .. S_T`` (``S_T`` bootstraps the rollout's
             end).
-        final_values, final_sigmas: ``[T, N]`` critic outputs on the final observation of a truncated episode
+        final_values, final_sigmas: ``[T, ...]`` critic outputs on the final observation of a truncated episode
             (read only where ``truncated``).
+        psi: the penalty, a number or an array that broadcasts against ``[T, ...]`` (one psi per trial).
 
     Returns:
-        ``advantages`` (``A_V - psi * A_sigma``), ``value_advantages``, ``sigma_advantages``, ``deltas``,
-        ``value_targets`` and ``sigma_targets`` (lambda-returns), all ``[T, N]``.
+        ``advantages`` (``A_V - psi * A_sigma``, exactly ``A_V`` where psi is 0), ``value_advantages``,
+        ``sigma_advantages``, ``deltas``, ``value_targets`` and ``sigma_targets`` (lambda-returns), all ``[T, ...]``.
     """
     terminated = np.asarray(terminated, bool)
     ends = terminated | np.asarray(truncated, bool)
@@ -410,7 +366,8 @@ def compute_advantages(
     deltas = td_error(rewards, discounts, np.where(ends, next_values, values[1:]), values[:-1])
     discounts_bar = gamma_bar(gamma, variance_lambda) * (1.0 - terminated)
     adv_s = variance_gae(deltas, discounts_bar, sigmas, gae_lambda, ends=ends, next_sigmas=next_sigmas)
-    advantages = adv_v - psi * adv_s if psi else adv_v
+    psi = np.asarray(psi, float)
+    advantages = np.where(psi == 0, adv_v, adv_v - psi * adv_s)
     return {
         "advantages": advantages,
         "value_advantages": adv_v,
@@ -427,149 +384,6 @@ def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------------------------------- training
-class _NullWriter:
-    def add_scalar(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _summary_writer(log_dir: Path, purge_step: int | None) -> Any:
-    """TensorBoard's SummaryWriter as a thin sink; its imports warn on current Pythons (not ours to fix)."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            from torch.utils.tensorboard import SummaryWriter
-
-            return SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
-    except ImportError:  # pragma: no cover - tensorboard is in the deep extra
-        warnings.warn("tensorboard is not installed: no event files are written", stacklevel=2)
-        return _NullWriter()
-
-
-class _State:
-    """Everything that changes during training, so that a checkpoint can save and restore it whole."""
-
-    def __init__(self, config: Config, obs_dim: int, act_dim: int) -> None:
-        torch.manual_seed(config.seed)
-        self.agent = Agent(obs_dim, act_dim, config.hidden_size)
-        # Built after the agent, so that its initialisation never changes the agent's: psi = 0 is plain PPO.
-        self.sigma = VarianceCritic(obs_dim, config.hidden_size) if config.variance_critic else None
-        # One Adam, one group per network: groups never mix (Adam is element-wise), so psi = 0 is plain PPO.
-        groups = [{"params": list(self.agent.parameters()), "lr": config.learning_rate}]
-        if self.sigma is not None:
-            groups.append({"params": list(self.sigma.parameters()), "lr": config.sigma_learning_rate})
-        self.optimizer = torch.optim.Adam(groups, eps=1e-5, fused=True)
-        seeds = np.random.SeedSequence(config.seed).spawn(2)
-        self.action_rng = np.random.default_rng(seeds[0])
-        self.minibatch_rng = np.random.default_rng(seeds[1])
-        self.obs_rms = RunningMeanStd((obs_dim,)) if config.norm_obs else None
-        self.return_rms = RunningMeanStd(()) if config.norm_reward else None
-        self.discounted_return = np.zeros(config.num_envs)
-        self.episode_return = np.zeros(config.num_envs)
-        self.episode_length = np.zeros(config.num_envs, np.int64)
-        self.episodes: list[tuple[int, float, int]] = []  # (global step, raw return, length)
-        self.metrics: list[list[float]] = []
-        self.iteration = 0
-        self.global_step = 0
-        self.obs_raw: np.ndarray | None = None
-
-    def checkpoint(self, config: Config, envs: gym.vector.VectorEnv, finished: bool) -> dict[str, Any]:
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "config": config_to_dict(config),
-            "finished": finished,
-            "iteration": self.iteration,
-            "global_step": self.global_step,
-            "agent": self.agent.state_dict(),
-            "sigma": self.sigma.state_dict() if self.sigma is not None else {},
-            "optimizer": self.optimizer.state_dict(),
-            "obs_rms": self.obs_rms.state_dict() if self.obs_rms is not None else {},
-            "return_rms": self.return_rms.state_dict() if self.return_rms is not None else {},
-            "discounted_return": torch.from_numpy(self.discounted_return.copy()),
-            "episode_return": torch.from_numpy(self.episode_return.copy()),
-            "episode_length": torch.from_numpy(self.episode_length.copy()),
-            "episodes": torch.tensor(self.episodes, dtype=torch.float64).reshape(-1, 3),
-            "metrics": torch.tensor(self.metrics, dtype=torch.float64).reshape(-1, len(METRICS)),
-            "action_rng": self.action_rng.bit_generator.state,
-            "minibatch_rng": self.minibatch_rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "obs_raw": torch.from_numpy(np.array(self.obs_raw, np.float64)),
-            "env_snapshots": list(envs.call("get_snapshot")),
-        }
-
-    def restore(self, ckpt: dict[str, Any], envs: gym.vector.VectorEnv) -> bool:
-        """Load a checkpoint written by :meth:`checkpoint`; True if every env's state was restored exactly."""
-        self.agent.load_state_dict(ckpt["agent"])
-        self.optimizer.load_state_dict(ckpt["optimizer"])
-        if self.sigma is not None:
-            self.sigma.load_state_dict(ckpt["sigma"])
-        if self.obs_rms is not None:
-            self.obs_rms.load_state_dict(ckpt["obs_rms"])
-        if self.return_rms is not None:
-            self.return_rms.load_state_dict(ckpt["return_rms"])
-        self.discounted_return = ckpt["discounted_return"].numpy().copy()
-        self.episode_return = ckpt["episode_return"].numpy().copy()
-        self.episode_length = ckpt["episode_length"].numpy().copy()
-        self.episodes = [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
-        self.metrics = ckpt["metrics"].tolist()
-        self.action_rng.bit_generator.state = ckpt["action_rng"]
-        self.minibatch_rng.bit_generator.state = ckpt["minibatch_rng"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        self.iteration = int(ckpt["iteration"])
-        self.global_step = int(ckpt["global_step"])
-        restored = _call_each(envs, "set_snapshot", ckpt["env_snapshots"])
-        if all(restored):
-            self.obs_raw = ckpt["obs_raw"].numpy().copy()
-            return True
-        # Documented exception: envs whose state cannot be restored start fresh episodes.
-        self.obs_raw, _ = envs.reset(seed=int(ckpt["config"]["seed"]) + 1_000_003 * self.iteration)
-        self.episode_return[:] = 0.0
-        self.episode_length[:] = 0
-        self.discounted_return[:] = 0.0
-        return False
-
-
-def _call_each(envs: gym.vector.VectorEnv, name: str, per_env: list[Any]) -> list[Any]:
-    """``envs.call`` with a different argument for each sub-env (Sync: directly; Async: through the pipes)."""
-    if isinstance(envs, gym.vector.SyncVectorEnv):
-        return [env.get_wrapper_attr(name)(arg_) for env, arg_ in zip(envs.envs, per_env, strict=True)]
-    for pipe, arg_ in zip(envs.parent_pipes, per_env, strict=True):
-        pipe.send(("_call", (name, (arg_,), {})))
-    results, successes = zip(*[pipe.recv() for pipe in envs.parent_pipes], strict=True)
-    envs._raise_if_errors(successes)
-    return list(results)
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load and validate a Safe PPO checkpoint; a corrupt or foreign file is a one-line ValueError."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        with warnings.catch_warnings():  # torch warns about foreign pickle protocols before refusing them
-            warnings.simplefilter("ignore")
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # torch raises many types for a bad file, with long advice; all mean the same to a user
-        raise ValueError(
-            f"{path} is not a readable Safe PPO checkpoint (corrupt, truncated, or not a file of plain tensors)"
-        ) from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a Safe PPO checkpoint (no '{CHECKPOINT_FORMAT}' format tag)")
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(
-            f"{path} has checkpoint version {ckpt.get('version')}, this safevar reads {CHECKPOINT_VERSION}"
-        )
-    return ckpt
-
-
-def _save_checkpoint(path: Path, ckpt: dict[str, Any]) -> None:
-    with atomic_open(path, "wb") as handle:
-        torch.save(ckpt, handle)
-
-
 def train(
     config: Config,
     *,
@@ -578,7 +392,7 @@ def train(
     progress: bool | Callable[[int], None] = False,
     max_iterations: int | None = None,
 ) -> Result:
-    """Train Safe PPO; with ``run_dir``, write config.json, metrics.csv, episodes.csv, events, checkpoint.pt.
+    """Train one Safe PPO trial (a batch of one); with ``run_dir``, write its folder (:class:`TrialFolder`).
 
     Args:
         config: the run's configuration.
@@ -588,322 +402,567 @@ def train(
         max_iterations: stop after this many iterations in this call, as if killed after the last checkpoint
             (used by the resume tests); ``None`` runs to the end.
     """
-    torch.set_num_threads(config.torch_threads)
-    run_path = Path(run_dir) if run_dir is not None else None
-    envs = make_vector_env(config)
-    try:
-        return _train(config, envs, run_path, resume, progress, max_iterations)
-    finally:
-        envs.close()
+    run_dirs = None if run_dir is None else [run_dir]
+    return train_batch(
+        [config], run_dirs=run_dirs, resume=resume, progress=progress, max_iterations=max_iterations
+    )[0]
 
 
-def _train(
-    config: Config,
-    envs: gym.vector.VectorEnv,
-    run_path: Path | None,
-    resume: bool,
-    progress: bool | Callable[[int], None],
-    max_iterations: int | None,
-) -> Result:
-    obs_dim = int(np.prod(envs.single_observation_space.shape))
-    act_dim = int(np.prod(envs.single_action_space.shape))
-    low = envs.single_action_space.low.astype(np.float64)
-    high = envs.single_action_space.high.astype(np.float64)
-    n, steps = config.num_envs, config.num_steps
-    state = _State(config, obs_dim, act_dim)
+def train_batch(
+    configs: Sequence[Config],
+    *,
+    run_dirs: Sequence[str | Path] | None = None,
+    resume: bool = False,
+    progress: bool | Callable[[int], None] = False,
+    max_iterations: int | None = None,
+) -> list[Result]:
+    """Train K trials at once in this process; ``configs`` may differ only in ``psi`` and ``seed``.
 
-    ckpt_path = run_path / CHECKPOINT_NAME if run_path is not None else None
-    if resume:
-        if ckpt_path is None or not ckpt_path.is_file():
-            raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {run_path}")
+    Trial k writes ``run_dirs[k]`` (config.json, metrics.csv, episodes.csv, tensorboard/, checkpoint.pt), exactly
+    the folder :func:`train` writes, and its numbers equal those of ``train(configs[k])`` (see the module
+    docstring). ``resume`` continues every trial from its checkpoint; ``progress`` gets the steps of all trials;
+    the other arguments are as in :func:`train`.
+    """
+    configs = list(configs)
+    check(len(configs) >= 1, "train_batch needs at least one config")
+    shared = [dataclasses.replace(c, psi=0.0, seed=0) for c in configs]
+    for config, same in zip(configs, shared, strict=True):
+        if same != shared[0]:
+            fields = [
+                f.name
+                for f in dataclasses.fields(Config)
+                if getattr(same, f.name) != getattr(shared[0], f.name)
+            ]
+            raise ValueError(
+                f"configs of one batch may differ only in psi and seed, not in {', '.join(fields)}"
+            )
+        check(config.psi >= 0, "psi must be >= 0")
+    paths = None if run_dirs is None else [Path(d) for d in run_dirs]
+    if paths is not None:
+        check(
+            len(paths) == len(configs),
+            f"{len(configs)} configs need {len(configs)} run_dirs, got {len(paths)}",
+        )
+        check(len(set(paths)) == len(paths), "every trial of a batch needs its own run_dir")
+    torch.set_num_threads(configs[0].torch_threads)
+    ckpts = _load_for_resume(configs, paths) if resume else None
+    if ckpts is not None:
+        ckpts = _catch_up(configs, paths, ckpts)  # type: ignore[arg-type]
+    return _run(configs, paths, ckpts, progress, max_iterations)
+
+
+def _load_for_resume(configs: list[Config], paths: list[Path] | None) -> list[dict[str, Any]]:
+    if paths is None:
+        raise FileNotFoundError("nothing to resume: no run_dir given")
+    ckpts = []
+    for config, path in zip(configs, paths, strict=True):
+        ckpt_path = path / CHECKPOINT_NAME
+        if not ckpt_path.is_file():
+            raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {path}")
         ckpt = load_checkpoint(ckpt_path)
-        saved = config_from_dict(Config, ckpt["config"])
+        if ckpt["version"] != CHECKPOINT_VERSION:
+            raise ValueError(f"{ckpt_path} was written by an older safevar: it can be evaluated, not resumed")
+        try:
+            saved = config_from_dict(Config, ckpt["config"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"{ckpt_path} has no valid config ({exc})") from None
         if saved != config:
             raise ValueError(
                 f"{ckpt_path} was written by a different config; resume with the run's own config.json"
             )
-        envs.reset(seed=config.seed)
-        _restore(state, ckpt, envs)
-    else:
-        state.obs_raw, _ = envs.reset(seed=config.seed)
-        if state.obs_rms is not None:
-            state.obs_rms.update(state.obs_raw)
-    if run_path is not None:
-        run_path.mkdir(parents=True, exist_ok=True)
-        write_json(run_path / "config.json", config_to_dict(config))
-    writer = (
-        _summary_writer(run_path / "tensorboard", state.global_step if resume else None)
-        if run_path is not None and config.tensorboard
-        else _NullWriter()
-    )
+        ckpts.append(ckpt)
+    return ckpts
+
+
+def _catch_up(configs: list[Config], paths: list[Path], ckpts: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Bring trials whose checkpoint lags (a kill between two trials' writes) up to the others' iteration."""
+    while len({int(c["iteration"]) for c in ckpts}) > 1:
+        iterations = [int(c["iteration"]) for c in ckpts]
+        low = min(iterations)
+        target = min(i for i in iterations if i > low)
+        lagging = [k for k, i in enumerate(iterations) if i == low]
+        _run(
+            [configs[k] for k in lagging],
+            [paths[k] for k in lagging],
+            [ckpts[k] for k in lagging],
+            False,
+            None,
+            until=target,
+        )
+        for k in lagging:
+            ckpts[k] = load_checkpoint(paths[k] / CHECKPOINT_NAME)
+    return ckpts
+
+
+class _Trials:
+    """Everything that changes during training, for K trials: networks, optimiser, normalisers, counters."""
+
+    def __init__(self, configs: list[Config], obs_dim: int, act_dim: int) -> None:
+        config = configs[0]
+        self.configs, self.k, self.e = configs, len(configs), config.num_envs
+        generators = [torch.Generator().manual_seed(c.seed) for c in configs]
+        self.agent = Agent(generators, obs_dim, act_dim, config.hidden_size)
+        # Built after the agent, so that its initialisation never changes the agent's: psi = 0 is plain PPO.
+        self.sigma = (
+            VarianceCritic(generators, obs_dim, config.hidden_size) if config.variance_critic else None
+        )
+        # One parameter buffer (and one set of Adam moments and one gradient clip) per network: Adam is
+        # element-wise, so the variance critic never touches the agent's update and psi = 0 is plain PPO.
+        self.buffers = [ParameterBuffer(self.agent)]
+        if self.sigma is not None:
+            self.buffers.append(ParameterBuffer(self.sigma))
+        self.optimizer = BatchedAdam(self.buffers, eps=1e-5)
+        self.action_rngs, self.minibatch_rngs = [], []
+        for c in configs:
+            action_seed, minibatch_seed = np.random.SeedSequence(c.seed).spawn(2)
+            self.action_rngs.append(np.random.default_rng(action_seed))
+            self.minibatch_rngs.append(np.random.default_rng(minibatch_seed))
+        self.psi = np.array([[c.psi] for c in configs])  # [K, 1], broadcasts against [T, K, E]
+        self.obs_rms = RunningMeanStd(self.k, (obs_dim,)) if config.norm_obs else None
+        self.return_rms = RunningMeanStd(self.k, ()) if config.norm_reward else None
+        self.discounted_return = np.zeros((self.k, self.e))
+        self.episode_return = np.zeros((self.k, self.e))
+        self.episode_length = np.zeros((self.k, self.e), np.int64)
+        self.episodes: list[list[tuple[int, float, int]]] = [
+            [] for _ in configs
+        ]  # (step, raw return, length)
+        self.metrics: list[list[list[float]]] = [[] for _ in configs]
+        self.iteration = 0
+        self.global_step = 0
+        self.obs_raw = np.zeros((self.k, self.e, obs_dim))
+
+    def action_std(self) -> np.ndarray:
+        """``exp(log_std)`` per trial, ``[K, 1, act_dim]`` float64 (one trial at a time: K-independent)."""
+        logstd = self.agent.actor_logstd.detach().numpy().astype(np.float64)
+        return np.stack([np.exp(row) for row in logstd])
+
+    def checkpoint(self, k: int, snapshots: list[dict[str, Any]], finished: bool) -> dict[str, Any]:
+        """Trial k's complete state (its envs' ``snapshots`` included), in the single-trial layout."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": config_to_dict(self.configs[k]),
+            "finished": finished,
+            "iteration": self.iteration,
+            "global_step": self.global_step,
+            "agent": self.buffers[0].trial_state(k),
+            "sigma": self.buffers[1].trial_state(k) if self.sigma is not None else {},
+            "optimizer": self.optimizer.trial_state(k),
+            "obs_rms": self.obs_rms.trial_state(k) if self.obs_rms is not None else {},
+            "return_rms": self.return_rms.trial_state(k) if self.return_rms is not None else {},
+            "discounted_return": torch.from_numpy(self.discounted_return[k].copy()),
+            "episode_return": torch.from_numpy(self.episode_return[k].copy()),
+            "episode_length": torch.from_numpy(self.episode_length[k].copy()),
+            "episodes": torch.tensor(self.episodes[k], dtype=torch.float64).reshape(-1, 3),
+            "metrics": torch.tensor(self.metrics[k], dtype=torch.float64).reshape(-1, len(METRICS)),
+            "action_rng": self.action_rngs[k].bit_generator.state,
+            "minibatch_rng": self.minibatch_rngs[k].bit_generator.state,
+            "obs_raw": torch.from_numpy(np.array(self.obs_raw[k], np.float64)),
+            "env_snapshots": snapshots,
+        }
+
+    def restore(self, k: int, ckpt: dict[str, Any]) -> None:
+        """Load trial k from a checkpoint written by :meth:`checkpoint` (its envs are restored separately)."""
+        self.buffers[0].load_trial_state(k, ckpt["agent"])
+        if self.sigma is not None:
+            self.buffers[1].load_trial_state(k, ckpt["sigma"])
+        self.optimizer.load_trial_state(k, ckpt["optimizer"])
+        if self.obs_rms is not None:
+            self.obs_rms.load_trial_state(k, ckpt["obs_rms"])
+        if self.return_rms is not None:
+            self.return_rms.load_trial_state(k, ckpt["return_rms"])
+        self.discounted_return[k] = ckpt["discounted_return"].numpy()
+        self.episode_return[k] = ckpt["episode_return"].numpy()
+        self.episode_length[k] = ckpt["episode_length"].numpy()
+        self.episodes[k] = [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
+        self.metrics[k] = ckpt["metrics"].tolist()
+        self.action_rngs[k].bit_generator.state = ckpt["action_rng"]
+        self.minibatch_rngs[k].bit_generator.state = ckpt["minibatch_rng"]
+        self.iteration = int(ckpt["iteration"])
+        self.global_step = int(ckpt["global_step"])
+        self.obs_raw[k] = ckpt["obs_raw"].numpy()
+
+    def result(self, k: int, run_dir: Path | None) -> Result:
+        metrics = np.array(self.metrics[k], np.float64).reshape(-1, len(METRICS))
+        episodes = np.array(self.episodes[k], np.float64).reshape(-1, 3)
+        parameters = {f"agent.{n}": t for n, t in self.buffers[0].trial_state(k).items()}
+        if self.sigma is not None:
+            parameters.update({f"sigma.{n}": t for n, t in self.buffers[1].trial_state(k).items()})
+        return Result(
+            config=self.configs[k],
+            metrics={name: metrics[:, i] for i, name in enumerate(METRICS)},
+            episode_returns=episodes[:, 1],
+            episode_lengths=episodes[:, 2].astype(np.int64),
+            episode_steps=episodes[:, 0].astype(np.int64),
+            parameters=parameters,
+            run_dir=run_dir,
+        )
+
+
+def _run(
+    configs: list[Config],
+    paths: list[Path] | None,
+    ckpts: list[dict[str, Any]] | None,
+    progress: bool | Callable[[int], None],
+    max_iterations: int | None,
+    until: int | None = None,
+) -> list[Result]:
+    config = configs[0]
+    k_trials, n_envs = len(configs), config.num_envs
+    envs = make_vector_env(config, k_trials * n_envs)
+    folders: list[TrialFolder] = []
+    try:
+        obs_dim = int(np.prod(envs.single_observation_space.shape))
+        act_dim = int(np.prod(envs.single_action_space.shape))
+        state = _Trials(configs, obs_dim, act_dim)
+        seeds = trial_seeds([c.seed for c in configs], n_envs)
+        if ckpts is not None:
+            envs.reset(seed=seeds)
+            _restore(state, ckpts, envs)
+        else:
+            state.obs_raw = envs.reset(seed=seeds)[0].reshape(k_trials, n_envs, obs_dim)
+            if state.obs_rms is not None:
+                state.obs_rms.update(state.obs_raw)
+        if paths is not None:
+            purge = state.global_step if ckpts is not None else None
+            folders = [
+                TrialFolder(p, config_to_dict(c), c.tensorboard, purge)
+                for c, p in zip(configs, paths, strict=True)
+            ]
+        _loop(state, envs, folders, progress, max_iterations, until)
+    finally:
+        envs.close()
+        for folder in folders:
+            folder.close()
+    return [state.result(k, paths[k] if paths is not None else None) for k in range(k_trials)]
+
+
+def _restore(state: _Trials, ckpts: list[dict[str, Any]], envs: gym.vector.VectorEnv) -> None:
+    try:
+        for k, ckpt in enumerate(ckpts):
+            state.restore(k, ckpt)
+        restored = set_snapshots(envs, [snap for ckpt in ckpts for snap in ckpt["env_snapshots"]])
+    except (KeyError, RuntimeError, TypeError, IndexError) as exc:
+        raise ValueError(
+            f"checkpoint does not match this config: {' '.join(str(exc).split())[:200]}"
+        ) from None
+    if not all(restored):  # documented exception: envs whose state cannot be restored start fresh episodes
+        seeds = trial_seeds([c.seed + 1_000_003 * state.iteration for c in state.configs], state.e)
+        obs, _ = envs.reset(seed=seeds)
+        state.obs_raw = obs.reshape(state.obs_raw.shape)
+        state.episode_return[:] = 0.0
+        state.episode_length[:] = 0
+        state.discounted_return[:] = 0.0
+
+
+def _loop(
+    state: _Trials,
+    envs: gym.vector.VectorEnv,
+    folders: list[TrialFolder],
+    progress: bool | Callable[[int], None],
+    max_iterations: int | None,
+    until: int | None,
+) -> None:
+    config = state.configs[0]
+    k_trials, n_envs, steps = state.k, state.e, config.num_steps
+    obs_dim, act_dim = state.obs_raw.shape[-1], state.agent.actor_logstd.shape[-1]
+    low = envs.single_action_space.low.astype(np.float64)
+    high = envs.single_action_space.high.astype(np.float64)
+    end = config.num_iterations if until is None else until
     bar = None
     if progress is True:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=config.num_iterations * config.batch_size, initial=state.global_step, unit="step")
+        total = config.num_iterations * config.batch_size * k_trials
+        bar = tqdm(total=total, initial=state.global_step * k_trials, unit="step")
     report = progress if callable(progress) else None
 
-    obs_buf = np.zeros((steps, n, obs_dim), np.float32)
-    act_buf = np.zeros((steps, n, act_dim), np.float32)
-    rew_buf = np.zeros((steps, n))
-    term_buf = np.zeros((steps, n), bool)
-    trunc_buf = np.zeros((steps, n), bool)
-    final_obs_buf = np.zeros((steps, n, obs_dim), np.float32)
+    # rollout buffers, trial-major so that [K, T * E, ...] views are free
+    obs_buf = np.zeros((k_trials, steps, n_envs, obs_dim), np.float32)
+    act_buf = np.zeros((k_trials, steps, n_envs, act_dim), np.float32)
+    rew_buf = np.zeros((k_trials, steps, n_envs))
+    term_buf = np.zeros((k_trials, steps, n_envs), bool)
+    trunc_buf = np.zeros((k_trials, steps, n_envs), bool)
+    final_obs_buf = np.zeros((k_trials, steps, n_envs, obs_dim), np.float32)
 
     obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
     done_this_call = 0
     try:
-        while state.iteration < config.num_iterations:
+        while state.iteration < end:
             if max_iterations is not None and done_this_call >= max_iterations:
                 break
             start = time.perf_counter()
             frac = 1.0 - state.iteration / config.num_iterations if config.anneal_lr else 1.0
-            state.optimizer.param_groups[0]["lr"] = frac * config.learning_rate
-            if state.sigma is not None:
-                state.optimizer.param_groups[1]["lr"] = frac * config.sigma_learning_rate
-            std = np.exp(state.agent.actor_logstd.detach().numpy().astype(np.float64))
-            finished: list[float] = []
+            lrs = [frac * config.learning_rate, frac * config.sigma_learning_rate][: len(state.buffers)]
+            std = state.action_std()
+            finished: list[list[float]] = [[] for _ in range(k_trials)]
             trunc_buf[:] = False
+            final_obs_buf[:] = 0.0
 
             # ---- rollout: only the policy mean runs per step; values and log-probs are batched afterwards
             for t in range(steps):
-                obs_buf[t] = obs
+                obs_buf[:, t] = obs
                 with torch.no_grad():
                     mean = state.agent.actor_mean(torch.from_numpy(obs)).numpy()
-                action = mean + std * state.action_rng.standard_normal((n, act_dim))
-                act_buf[t] = action
-                raw_next, reward, terminated, truncated, info = envs.step(np.clip(action, low, high))
-                state.global_step += n
+                noise = np.stack([rng.standard_normal((n_envs, act_dim)) for rng in state.action_rngs])
+                action = mean + std * noise
+                act_buf[:, t] = action
+                raw_next, reward, terminated, truncated, info = envs.step(
+                    np.clip(action, low, high).reshape(k_trials * n_envs, act_dim)
+                )
+                raw_next = raw_next.reshape(k_trials, n_envs, obs_dim)
+                reward = reward.reshape(k_trials, n_envs)
+                terminated = terminated.reshape(k_trials, n_envs)
+                truncated = truncated.reshape(k_trials, n_envs)
+                state.global_step += n_envs
                 state.episode_return += reward
                 state.episode_length += 1
                 done = terminated | truncated
+                if config.reward_scale != 1.0:
+                    reward = reward * config.reward_scale
                 if state.return_rms is not None:
                     state.discounted_return = state.discounted_return * config.gamma + reward
                     state.return_rms.update(state.discounted_return)
-                    reward = np.clip(
-                        reward / np.sqrt(state.return_rms.var + 1e-8), -config.clip_reward, config.clip_reward
-                    )
+                    scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
+                    reward = np.clip(reward / scale, -config.clip_reward, config.clip_reward)
                     state.discounted_return[done] = 0.0
-                rew_buf[t] = reward
-                term_buf[t] = terminated
+                rew_buf[:, t] = reward
+                term_buf[:, t] = terminated
                 if state.obs_rms is not None:
                     state.obs_rms.update(raw_next)
                 if truncated.any():
-                    idx = np.flatnonzero(truncated)
-                    final = np.stack([info["final_obs"][i] for i in idx])
-                    final_obs_buf[t, idx] = normalise_obs(final, state.obs_rms, config.clip_obs)
-                    trunc_buf[t] = truncated
-                for i in np.flatnonzero(done):
-                    state.episodes.append(
-                        (state.global_step, float(state.episode_return[i]), int(state.episode_length[i]))
-                    )
-                    finished.append(float(state.episode_return[i]))
-                    state.episode_return[i] = 0.0
-                    state.episode_length[i] = 0
+                    final = np.zeros((k_trials, n_envs, obs_dim))
+                    for j in np.flatnonzero(truncated):
+                        final[j // n_envs, j % n_envs] = info["final_obs"][j]
+                    normed = normalise_obs(final, state.obs_rms, config.clip_obs)
+                    final_obs_buf[:, t][truncated] = normed[truncated]
+                    trunc_buf[:, t] = truncated
+                for k, i in zip(*np.nonzero(done), strict=True):
+                    ret, length = float(state.episode_return[k, i]), int(state.episode_length[k, i])
+                    state.episodes[k].append((state.global_step, ret, length))
+                    finished[k].append(ret)
+                state.episode_return[done] = 0.0
+                state.episode_length[done] = 0
                 state.obs_raw = raw_next
                 obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)
 
-            # ---- critics on every observation of the rollout at once
-            trunc_idx = np.flatnonzero(trunc_buf.reshape(-1))
-            all_obs = np.concatenate(
-                [obs_buf.reshape(-1, obs_dim), obs, final_obs_buf.reshape(-1, obs_dim)[trunc_idx]]
-            )
+            # ---- critics and old log-probs on every observation of the rollout at once
+            rows = steps * n_envs
+            flat_obs = torch.from_numpy(obs_buf.reshape(k_trials, rows, obs_dim))
+            flat_act = torch.from_numpy(act_buf.reshape(k_trials, rows, act_dim))
             with torch.no_grad():
-                all_t = torch.from_numpy(all_obs)
-                v_all = state.agent.value(all_t).numpy().astype(np.float64)
-                s_all = (
-                    state.sigma(all_t).numpy().astype(np.float64)
-                    if state.sigma is not None
-                    else np.zeros(len(all_obs))
-                )
-                logp_old = state.agent.log_prob(
-                    all_t[: steps * n], torch.from_numpy(act_buf.reshape(-1, act_dim))
-                )
-            values = v_all[: (steps + 1) * n].reshape(steps + 1, n)
-            sigmas = s_all[: (steps + 1) * n].reshape(steps + 1, n)
-            final_v = np.zeros(steps * n)
-            final_s = np.zeros(steps * n)
-            final_v[trunc_idx] = v_all[(steps + 1) * n :]
-            final_s[trunc_idx] = s_all[(steps + 1) * n :]
+                seen = pad_rows(torch.cat([flat_obs, torch.from_numpy(obs)], dim=1))
+                values = state.agent.value(seen)[:, : rows + n_envs].numpy().astype(np.float64)
+                sigmas = _sigma(state, seen)[:, : rows + n_envs]
+                logp_old = state.agent.log_prob(pad_rows(flat_obs), pad_rows(flat_act))[:, :rows]
+                final_v = final_s = np.zeros((k_trials, rows))
+                if trunc_buf.any():
+                    final_in = pad_rows(torch.from_numpy(final_obs_buf.reshape(k_trials, rows, obs_dim)))
+                    final_v = state.agent.value(final_in)[:, :rows].numpy().astype(np.float64)
+                    final_s = _sigma(state, final_in)[:, :rows]
+
+            def time_major(
+                x: np.ndarray, length: int = steps
+            ) -> np.ndarray:  # [K, length * E] -> [length, K, E]
+                return x.reshape(k_trials, length, n_envs).transpose(1, 0, 2)
+
             targets = compute_advantages(
-                rew_buf,
-                term_buf,
-                trunc_buf,
-                values,
-                final_v.reshape(steps, n),
-                sigmas,
-                final_s.reshape(steps, n),
+                rew_buf.transpose(1, 0, 2),
+                term_buf.transpose(1, 0, 2),
+                trunc_buf.transpose(1, 0, 2),
+                time_major(values, steps + 1),
+                time_major(final_v),
+                time_major(sigmas, steps + 1),
+                time_major(final_s),
                 gamma=config.gamma,
                 gae_lambda=config.gae_lambda,
                 variance_lambda=config.variance_lambda,
-                psi=config.psi,
+                psi=state.psi,
             )
-            stats = _update(config, state, obs_buf, act_buf, logp_old, values[:-1], targets)
-            stats["explained_variance_value"] = explained_variance(values[:-1], targets["value_targets"])
-            stats["explained_variance_sigma"] = (
-                explained_variance(sigmas[:-1], targets["sigma_targets"])
-                if state.sigma is not None
-                else float("nan")
+
+            def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E] -> [K, T * E] float32
+                return torch.from_numpy(np.ascontiguousarray(x.transpose(1, 0, 2), np.float32)).flatten(1)
+
+            old_values = values.reshape(k_trials, steps + 1, n_envs)[:, :steps].reshape(k_trials, rows)
+            stats = _update(
+                config,
+                state,
+                lrs,
+                flat_obs,
+                flat_act,
+                logp_old,
+                torch.from_numpy(old_values.astype(np.float32)),
+                trial_major(targets["advantages"]),
+                trial_major(targets["value_targets"]),
+                trial_major(targets["sigma_targets"]),
             )
 
             state.iteration += 1
             done_this_call += 1
             elapsed = time.perf_counter() - start
-            recent = [r for _, r, _ in state.episodes[-SCORE_WINDOW:]]
-            row = {
-                "iteration": state.iteration,
-                "global_step": state.global_step,
-                "episodic_return": float(np.mean(finished)) if finished else float("nan"),
-                "score": float(np.mean(recent)) if recent else float("nan"),
-                "episodes": len(state.episodes),
-                "learning_rate": state.optimizer.param_groups[0]["lr"],
-                "steps_per_second": config.batch_size / elapsed,
-                **stats,
-            }
-            state.metrics.append([float(row[name]) for name in METRICS])
-            for name in METRICS[2:]:
-                if math.isfinite(row[name]):
-                    writer.add_scalar(f"safe_ppo/{name}", row[name], state.global_step)
+            value_targets = targets["value_targets"].transpose(1, 0, 2)
+            sigma_targets = targets["sigma_targets"].transpose(1, 0, 2)
+            old_sigmas = sigmas.reshape(k_trials, steps + 1, n_envs)[:, :steps]
+            for k in range(k_trials):
+                recent = [r for _, r, _ in state.episodes[k][-SCORE_WINDOW:]]
+                row = {
+                    "iteration": state.iteration,
+                    "global_step": state.global_step,
+                    "episodic_return": float(np.mean(finished[k])) if finished[k] else float("nan"),
+                    "score": float(np.mean(recent)) if recent else float("nan"),
+                    "episodes": len(state.episodes[k]),
+                    "learning_rate": lrs[0],
+                    "steps_per_second": config.batch_size / elapsed,
+                    "explained_variance_value": explained_variance(
+                        old_values[k].reshape(steps, n_envs), value_targets[k]
+                    ),
+                    "explained_variance_sigma": explained_variance(old_sigmas[k], sigma_targets[k])
+                    if state.sigma is not None
+                    else float("nan"),
+                    **{name: float(values_k[k]) for name, values_k in stats.items()},
+                }
+                state.metrics[k].append([float(row[name]) for name in METRICS])
+                if folders:
+                    for name in METRICS[2:]:
+                        if math.isfinite(row[name]):
+                            folders[k].writer.add_scalar(f"safe_ppo/{name}", row[name], state.global_step)
             if bar is not None:
-                bar.update(config.batch_size)
-                bar.set_postfix(score=f"{row['score']:.1f}")
+                bar.update(config.batch_size * k_trials)
+                bar.set_postfix(score=f"{np.nanmean([m[-1][3] for m in state.metrics]):.1f}")
             if report is not None:
-                report(config.batch_size)
+                report(config.batch_size * k_trials)
             last = state.iteration == config.num_iterations
-            if ckpt_path is not None and (last or state.iteration % config.checkpoint_every == 0):
-                _save_checkpoint(ckpt_path, state.checkpoint(config, envs, finished=last))
-                _write_tables(run_path, state)
+            if folders and (last or state.iteration == end or state.iteration % config.checkpoint_every == 0):
+                snapshots = get_snapshots(envs)
+                for k, folder in enumerate(folders):
+                    trial_snaps = snapshots[k * n_envs : (k + 1) * n_envs]
+                    folder.write(
+                        state.checkpoint(k, trial_snaps, finished=last),
+                        METRICS,
+                        state.metrics[k],
+                        state.episodes[k],
+                    )
     finally:
-        writer.close()
         if bar is not None:
             bar.close()
 
-    metrics = np.array(state.metrics, np.float64).reshape(-1, len(METRICS))
-    episodes = np.array(state.episodes, np.float64).reshape(-1, 3)
-    parameters = {f"agent.{k}": v.detach().clone() for k, v in state.agent.state_dict().items()}
-    if state.sigma is not None:
-        parameters.update({f"sigma.{k}": v.detach().clone() for k, v in state.sigma.state_dict().items()})
-    return Result(
-        config=config,
-        metrics={name: metrics[:, i] for i, name in enumerate(METRICS)},
-        episode_returns=episodes[:, 1],
-        episode_lengths=episodes[:, 2].astype(np.int64),
-        episode_steps=episodes[:, 0].astype(np.int64),
-        parameters=parameters,
-        run_dir=run_path,
-    )
 
-
-def _restore(state: _State, ckpt: dict[str, Any], envs: gym.vector.VectorEnv) -> bool:
-    snapshots = ckpt["env_snapshots"]
-    if len(snapshots) != envs.num_envs:
-        raise ValueError(f"checkpoint has {len(snapshots)} env states, the config makes {envs.num_envs} envs")
-    try:
-        return state.restore(ckpt, envs)
-    except (KeyError, RuntimeError, TypeError) as exc:
-        raise ValueError(
-            f"checkpoint does not match this config: {' '.join(str(exc).split())[:200]}"
-        ) from None
-
-
-def _write_tables(run_path: Path, state: _State) -> None:
-    write_csv(run_path / "metrics.csv", METRICS, state.metrics)
-    write_csv(run_path / "episodes.csv", ("global_step", "return", "length"), state.episodes)
-
-
-def _clip_grad_norm(grads: list[torch.Tensor], max_norm: float) -> None:
-    """In-place global-norm clipping of one parameter group (``nn.utils.clip_grad_norm_``, leaner)."""
-    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
-    torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+def _sigma(state: _Trials, obs: torch.Tensor) -> np.ndarray:
+    if state.sigma is None:
+        return np.zeros(obs.shape[:2])
+    return state.sigma(obs).numpy().astype(np.float64)
 
 
 def _update(
     config: Config,
-    state: _State,
-    obs_buf: np.ndarray,
-    act_buf: np.ndarray,
+    state: _Trials,
+    lrs: list[float],
+    b_obs: torch.Tensor,
+    b_act: torch.Tensor,
     logp_old: torch.Tensor,
-    values_old: np.ndarray,
-    targets: dict[str, np.ndarray],
-) -> dict[str, float]:
-    """PPO epochs over the batch; the variance critic is fitted on the same minibatches.
+    b_val: torch.Tensor,
+    b_adv: torch.Tensor,
+    b_ret: torch.Tensor,
+    b_sret: torch.Tensor,
+) -> dict[str, np.ndarray]:
+    """PPO epochs over the batch, every trial on its own minibatches; the variance critic is fitted beside.
 
-    The two losses share one backward pass, but their parameters are disjoint and each group's gradient is
-    clipped on its own, so the policy and value critic get exactly the gradient of plain PPO.
+    All ``[K, B, ...]``. The losses of all trials and both networks share one backward pass, but no parameter is
+    shared: trial k's gradient is that of its own loss, and each network's gradient is clipped per trial on its
+    own, so the policy and value critic get exactly the gradient of plain PPO. With ``target_kl``, a trial whose
+    KL exceeds it stops updating (its parameters and Adam state freeze) until the next iteration.
     """
-    b_obs = torch.from_numpy(obs_buf.reshape(-1, obs_buf.shape[-1]))
-    b_act = torch.from_numpy(act_buf.reshape(-1, act_buf.shape[-1]))
-    b_adv = torch.from_numpy(targets["advantages"].reshape(-1).astype(np.float32))
-    b_ret = torch.from_numpy(targets["value_targets"].reshape(-1).astype(np.float32))
-    b_val = torch.from_numpy(values_old.reshape(-1).astype(np.float32))
-    b_sret = torch.from_numpy(targets["sigma_targets"].reshape(-1).astype(np.float32))
     agent, sigma = state.agent, state.sigma
-    agent_params = list(agent.parameters())
-    sigma_params = list(sigma.parameters()) if sigma is not None else []
-    clip_count = torch.zeros(())
-    minibatches = 0
-    pg_loss = v_loss = s_loss = approx_kl = torch.zeros(())
+    k_trials, batch = b_adv.shape
+    trials = torch.arange(k_trials)[:, None]
     eps = config.clip_coef
+    active = np.ones(k_trials, bool)
+    zeros = torch.zeros(k_trials)
+    last = {"policy_loss": zeros, "value_loss": zeros, "variance_loss": zeros, "approx_kl": zeros}
+    clip_sum, minibatches = torch.zeros(k_trials), torch.zeros(k_trials)
     for _ in range(config.update_epochs):
-        order = torch.from_numpy(state.minibatch_rng.permutation(config.batch_size))
-        for start in range(0, config.batch_size, config.minibatch_size):
-            mb = order[start : start + config.minibatch_size]
-            obs_mb = b_obs[mb]
-            log_ratio = agent.log_prob(obs_mb, b_act[mb]) - logp_old[mb]
+        # a stopped trial draws no order, so its generator stays where it would be had it run alone
+        order = torch.from_numpy(
+            np.stack(
+                [
+                    rng.permutation(batch) if on else np.arange(batch)
+                    for rng, on in zip(state.minibatch_rngs, active, strict=True)
+                ]
+            )
+        )
+        for start in range(0, batch, config.minibatch_size):
+            mb = order[:, start : start + config.minibatch_size]
+            obs_mb = b_obs[trials, mb]
+            log_ratio = agent.log_prob(obs_mb, b_act[trials, mb]) - logp_old[trials, mb]
             ratio = log_ratio.exp()
-            with torch.no_grad():
-                approx_kl = ((ratio - 1) - log_ratio).mean()
-                clip_count += ((ratio - 1.0).abs() > eps).float().mean()
-            minibatches += 1
-            adv = b_adv[mb]
+            adv = b_adv[trials, mb]
             if config.norm_adv:
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps)).mean()
+                adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+            pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps)).mean(1)
             new_value = agent.value(obs_mb)
+            ret, old = b_ret[trials, mb], b_val[trials, mb]
             if config.clip_vloss:
-                clipped = b_val[mb] + (new_value - b_val[mb]).clamp(-eps, eps)
-                v_loss = 0.5 * torch.max((new_value - b_ret[mb]) ** 2, (clipped - b_ret[mb]) ** 2).mean()
+                clipped = old + (new_value - old).clamp(-eps, eps)
+                v_loss = 0.5 * torch.max((new_value - ret) ** 2, (clipped - ret) ** 2).mean(1)
             else:
-                v_loss = 0.5 * ((new_value - b_ret[mb]) ** 2).mean()
+                v_loss = 0.5 * ((new_value - ret) ** 2).mean(1)
             loss = pg_loss + config.vf_coef * v_loss
             if config.ent_coef:
                 loss = loss - config.ent_coef * agent.entropy()
+            s_loss = zeros
             if sigma is not None:
-                s_loss = 0.5 * ((sigma(obs_mb) - b_sret[mb]) ** 2).mean()
+                s_loss = 0.5 * ((sigma(obs_mb) - b_sret[trials, mb]) ** 2).mean(1)
                 loss = loss + s_loss
-            state.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            _clip_grad_norm([p.grad for p in agent_params], config.max_grad_norm)
-            if sigma is not None:
-                _clip_grad_norm([p.grad for p in sigma_params], config.max_grad_norm)
-            state.optimizer.step()
-        if config.target_kl and float(approx_kl) > config.target_kl:
-            break
-    return {
-        "policy_loss": float(pg_loss.detach()),
-        "value_loss": float(v_loss.detach()),
-        "variance_loss": float(s_loss.detach()) if sigma is not None else float("nan"),
-        "entropy": float(agent.entropy().detach()),
-        "approx_kl": float(approx_kl),
-        "clip_fraction": float(clip_count) / max(minibatches, 1),
-    }
+            for buffer in state.buffers:
+                buffer.zero_grad()
+            loss.sum().backward()
+            grads = [buffer.grad() for buffer in state.buffers]
+            for grad in grads:
+                clip_grad_norm_per_trial(grad, config.max_grad_norm)
+            state.optimizer.step(grads, lrs, active)
+            with torch.no_grad():
+                now = torch.from_numpy(active)
+                new = {
+                    "policy_loss": pg_loss,
+                    "value_loss": v_loss,
+                    "variance_loss": s_loss,
+                    "approx_kl": ((ratio - 1) - log_ratio).mean(1),
+                }
+                last = {name: torch.where(now, value.detach(), last[name]) for name, value in new.items()}
+                clip_sum += torch.where(now, ((ratio - 1.0).abs() > eps).float().mean(1), 0.0)
+                minibatches += now.float()
+        if config.target_kl:
+            active &= ~(last["approx_kl"].numpy() > config.target_kl)
+            if not active.any():
+                break
+    out = {name: value.numpy().astype(np.float64) for name, value in last.items()}
+    if sigma is None:
+        out["variance_loss"] = np.full(k_trials, np.nan)
+    out["entropy"] = agent.entropy().detach().numpy().astype(np.float64)
+    out["clip_fraction"] = (clip_sum / minibatches.clamp(min=1)).numpy().astype(np.float64)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------- evaluation
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and validate a Safe PPO checkpoint (version 1 or 2); a corrupt or foreign file is a ValueError."""
+    return ckpt_io.load_checkpoint(path, CHECKPOINT_FORMAT, (1, CHECKPOINT_VERSION))
+
+
 def policy_from_checkpoint(ckpt: dict[str, Any]) -> tuple[Config, Agent, RunningMeanStd | None]:
-    """The config, the policy and the frozen observation statistics stored in a checkpoint."""
+    """The config, the policy (a batch of one) and the frozen observation statistics stored in a checkpoint."""
     try:
         config = config_from_dict(Config, ckpt["config"])
         envs = make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=1)
         obs_dim = int(np.prod(envs.single_observation_space.shape))
         act_dim = int(np.prod(envs.single_action_space.shape))
         envs.close()
-        agent = Agent(obs_dim, act_dim, config.hidden_size)
-        agent.load_state_dict(ckpt["agent"])
+        agent = Agent([torch.Generator().manual_seed(0)], obs_dim, act_dim, config.hidden_size)
+        ParameterBuffer(agent).load_trial_state(0, ckpt["agent"])
         rms = None
         if config.norm_obs:
-            rms = RunningMeanStd((obs_dim,))
-            rms.load_state_dict(ckpt["obs_rms"])
+            rms = RunningMeanStd(1, (obs_dim,))
+            rms.load_trial_state(0, ckpt["obs_rms"])
     except (KeyError, RuntimeError, TypeError, AttributeError) as exc:
         raise ValueError(
             f"checkpoint is incomplete or inconsistent: {' '.join(str(exc).split())[:200]}"
@@ -924,31 +983,18 @@ def evaluate(
     The episodes are split evenly over ``num_envs`` envs and each env counts only its own quota, so short
     episodes are not over-represented. ``deterministic`` acts with the policy mean instead of sampling.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    quota = episode_quotas(episodes, num_envs)
     config, agent, rms = policy_from_checkpoint(ckpt)
-    n = min(num_envs, episodes)
-    quota = np.full(n, episodes // n) + (np.arange(n) < episodes % n)
-    envs = make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=n)
-    rng = np.random.default_rng(seed)
-    low, high = envs.single_action_space.low, envs.single_action_space.high
-    std = np.exp(agent.actor_logstd.detach().numpy().astype(np.float64))
-    returns: list[float] = []
-    counts = np.zeros(n, np.int64)
-    running = np.zeros(n)
+    std = np.exp(agent.actor_logstd.detach().numpy()[0].astype(np.float64))
+
+    def act(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.from_numpy(normalise_obs(obs[None], rms, config.clip_obs))
+            mean = agent.actor_mean(x)[0].numpy()
+        return mean if deterministic else mean + std * rng.standard_normal(mean.shape)
+
+    envs = make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=len(quota))
     try:
-        obs, _ = envs.reset(seed=seed)
-        while (counts < quota).any():
-            with torch.no_grad():
-                mean = agent.actor_mean(torch.from_numpy(normalise_obs(obs, rms, config.clip_obs))).numpy()
-            action = mean if deterministic else mean + std * rng.standard_normal(mean.shape)
-            obs, reward, terminated, truncated, _ = envs.step(np.clip(action, low, high))
-            running += reward
-            for i in np.flatnonzero(terminated | truncated):
-                if counts[i] < quota[i]:
-                    returns.append(float(running[i]))
-                    counts[i] += 1
-                running[i] = 0.0
+        return fresh_episode_returns(envs, act, quota, seed)
     finally:
         envs.close()
-    return np.asarray(returns)
