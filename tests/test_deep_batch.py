@@ -59,10 +59,12 @@ def test_trial_of_a_batch_equals_the_same_trial_alone(env):
     # InvertedPendulum terminates early, Pendulum is cut by the time limit: both bootstrap paths are exercised
     base = dataclasses.replace(TINY, env=env)
     configs = [dataclasses.replace(base, psi=psi, seed=seed) for psi in (0.0, 0.15, 1.0) for seed in (1, 2)]
-    batch = train_batch(configs)
+    batch = train_batch(configs)  # two pipelined groups of three trials
     for config, trial in zip(configs, batch, strict=True):
         assert trial.config == config
         assert_same_run(trial, train(config))
+    for a, b in zip(batch, train_batch(configs, groups=4), strict=True):  # other groups: the same numbers
+        assert_same_run(a, b)
     # and the trials really differ from each other (a batch that copied one trial would pass the loop above
     # only if every trial were that trial)
     assert not np.array_equal(batch[0].episode_returns, batch[1].episode_returns)

@@ -189,7 +189,7 @@ class BatchedAdam:
     """Adam (Kingma & Ba 2015, torch's formulation and defaults but ``eps``) with one step counter per trial.
 
     ``m <- lerp(m, g, 1 - b1)``, ``v <- b2 v + (1 - b2) g^2``,
-    ``p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)``, element-wise, one buffer per network
+    ``p <- p + (-lr / (1 - b1^t) * m) / (sqrt(v) / sqrt(1 - b2^t) + eps)``, element-wise, one buffer per network
     (each with its own learning rate). A trial that is not ``active`` keeps its parameters, moments and step.
     """
 
@@ -215,19 +215,20 @@ class BatchedAdam:
         bc2_sqrt = torch.tensor([[math.sqrt(1 - b2 ** max(int(t), 1))] for t in steps])
         mask = None if active is None else torch.from_numpy(active)[:, None]
         for buffer, m, v, g, lr in zip(self.buffers, self.exp_avg, self.exp_avg_sq, grads, lrs, strict=True):
+            step = torch.tensor([[-(lr / c)] for c in bc1])
+            if mask is None:  # in place: the common case, a few passes over [K, P]
+                m.lerp_(g, 1 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1 - b2)
+                denom = v.sqrt().div_(bc2_sqrt).add_(self.eps)
+                buffer.data.addcdiv_(m * step, denom)
+                continue
             new_m = torch.lerp(m, g, 1 - b1)
-            new_v = v * b2
-            new_v.addcmul_(g, g, value=1 - b2)
-            denom = (new_v.sqrt() / bc2_sqrt).add_(self.eps)
-            update = new_m / denom * torch.tensor([[-(lr / c)] for c in bc1])
-            if mask is None:
-                m.copy_(new_m)
-                v.copy_(new_v)
-                buffer.data.add_(update)
-            else:
-                m.copy_(torch.where(mask, new_m, m))
-                v.copy_(torch.where(mask, new_v, v))
-                buffer.data.add_(torch.where(mask, update, 0.0))
+            new_v = (v * b2).addcmul_(g, g, value=1 - b2)
+            denom = new_v.sqrt().div_(bc2_sqrt).add_(self.eps)
+            update = torch.addcdiv(torch.zeros_like(m), new_m * step, denom)
+            m.copy_(torch.where(mask, new_m, m))
+            v.copy_(torch.where(mask, new_v, v))
+            buffer.data.add_(torch.where(mask, update, 0.0))
         self.steps = steps
 
     def trial_state(self, k: int) -> dict[str, object]:

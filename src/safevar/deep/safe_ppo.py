@@ -415,13 +415,17 @@ def train_batch(
     resume: bool = False,
     progress: bool | Callable[[int], None] = False,
     max_iterations: int | None = None,
+    groups: int | None = None,
 ) -> list[Result]:
     """Train K trials at once in this process; ``configs`` may differ only in ``psi`` and ``seed``.
 
     Trial k writes ``run_dirs[k]`` (config.json, metrics.csv, episodes.csv, tensorboard/, checkpoint.pt), exactly
     the folder :func:`train` writes, and its numbers equal those of ``train(configs[k])`` (see the module
     docstring). ``resume`` continues every trial from its checkpoint; ``progress`` gets the steps of all trials;
-    the other arguments are as in :func:`train`.
+    ``groups`` (default 2 when K > 1) splits the trials into that many groups, each with its own vector env
+    and batched networks, pipelined: while one group's envs step, the previous group's update runs in a second
+    thread, so env stepping and learning use both cores. It changes the wall-clock time, never the numbers. The
+    other arguments are as in :func:`train`.
     """
     configs = list(configs)
     check(len(configs) >= 1, "train_batch needs at least one config")
@@ -448,7 +452,9 @@ def train_batch(
     ckpts = _load_for_resume(configs, paths) if resume else None
     if ckpts is not None:
         ckpts = _catch_up(configs, paths, ckpts)  # type: ignore[arg-type]
-    return _run(configs, paths, ckpts, progress, max_iterations)
+    n_groups = (2 if len(configs) > 1 else 1) if groups is None else groups
+    check(n_groups >= 1, f"groups must be >= 1, got {n_groups}")
+    return _run(configs, paths, ckpts, progress, max_iterations, groups=n_groups)
 
 
 def _load_for_resume(configs: list[Config], paths: list[Path] | None) -> list[dict[str, Any]]:
@@ -606,35 +612,301 @@ def _run(
     progress: bool | Callable[[int], None],
     max_iterations: int | None,
     until: int | None = None,
+    groups: int = 1,
 ) -> list[Result]:
+    """Train the trials in ``groups`` groups: while one group's envs step, the previous group learns."""
     config = configs[0]
-    k_trials, n_envs = len(configs), config.num_envs
-    envs = make_vector_env(config, k_trials * n_envs)
-    folders: list[TrialFolder] = []
+    bounds = np.linspace(0, len(configs), min(groups, len(configs)) + 1).round().astype(int)
+    parts = [_Group() for _ in bounds[:-1]]
+    end = config.num_iterations if until is None else until
     try:
-        obs_dim = int(np.prod(envs.single_observation_space.shape))
-        act_dim = int(np.prod(envs.single_action_space.shape))
-        state = _Trials(configs, obs_dim, act_dim)
-        seeds = trial_seeds([c.seed for c in configs], n_envs)
+        for part, a, b in zip(parts, bounds[:-1], bounds[1:], strict=True):
+            part.open(
+                configs[a:b], None if paths is None else paths[a:b], None if ckpts is None else ckpts[a:b]
+            )
+        _schedule(parts, end, progress, max_iterations)
+    finally:
+        for part in parts:
+            part.close()
+    return [
+        part.state.result(k, part.paths[k] if part.paths else None)
+        for part in parts
+        for k in range(part.state.k)
+    ]
+
+
+class _Group:
+    """Trials that share one vector env and one set of batched networks; the unit of the pipeline."""
+
+    def open(
+        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None
+    ) -> None:
+        config = configs[0]
+        self.paths = paths
+        self.folders: list[TrialFolder] = []
+        self.envs = make_vector_env(config, len(configs) * config.num_envs)
+        obs_dim = int(np.prod(self.envs.single_observation_space.shape))
+        act_dim = int(np.prod(self.envs.single_action_space.shape))
+        self.state = state = _Trials(configs, obs_dim, act_dim)
+        seeds = trial_seeds([c.seed for c in configs], config.num_envs)
         if ckpts is not None:
-            envs.reset(seed=seeds)
-            _restore(state, ckpts, envs)
+            self.envs.reset(seed=seeds)
+            _restore(state, ckpts, self.envs)
         else:
-            state.obs_raw = envs.reset(seed=seeds)[0].reshape(k_trials, n_envs, obs_dim)
+            state.obs_raw = self.envs.reset(seed=seeds)[0].reshape(state.k, state.e, obs_dim)
             if state.obs_rms is not None:
                 state.obs_rms.update(state.obs_raw)
         if paths is not None:
             purge = state.global_step if ckpts is not None else None
-            folders = [
+            self.folders = [
                 TrialFolder(p, config_to_dict(c), c.tensorboard, purge)
                 for c, p in zip(configs, paths, strict=True)
             ]
-        _loop(state, envs, folders, progress, max_iterations, until)
-    finally:
-        envs.close()
-        for folder in folders:
+        self.obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
+        self.done_this_call = 0
+        self.last_time = time.perf_counter()
+        self.pending: list[dict[str, Any]] | None = None
+
+    def close(self) -> None:
+        if hasattr(self, "envs"):
+            self.envs.close()
+        for folder in getattr(self, "folders", []):
             folder.close()
-    return [state.result(k, paths[k] if paths is not None else None) for k in range(k_trials)]
+
+
+def _schedule(
+    parts: list[_Group], end: int, progress: bool | Callable[[int], None], max_iterations: int | None
+) -> None:
+    """Round-robin over the groups: the main thread steps group g's envs while a worker thread runs the
+    update of the group before it (torch releases the GIL, MuJoCo too), then waits for it. No group depends on
+    another, so the pipeline changes the wall-clock time only, never the numbers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    config = parts[0].state.configs[0]
+    k_all = sum(p.state.k for p in parts)
+    bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        total = config.num_iterations * config.batch_size * k_all
+        bar = tqdm(total=total, initial=parts[0].state.global_step * k_all, unit="step")
+    report = progress if callable(progress) else None
+
+    def wanted(part: _Group) -> bool:
+        return part.state.iteration < end and (max_iterations is None or part.done_this_call < max_iterations)
+
+    learning: tuple[_Group, Any, Any] | None = None
+    with ThreadPoolExecutor(max_workers=1) as worker:
+        try:
+            while True:
+                active = [p for p in parts if wanted(p)]
+                if not active and learning is None:
+                    break
+                # the group that is furthest behind goes next (not the one learning): they stay a rollout apart
+                ready = [p for p in active if learning is None or p is not learning[0]]
+                part = min(ready, key=lambda p: p.state.iteration) if ready else None
+                rollout = _rollout(part) if part is not None else None
+                if learning is not None:
+                    done_part, future, done_rollout = learning
+                    _finish(done_part, done_rollout, future.result(), parts, end)
+                    if bar is not None:
+                        bar.update(config.batch_size * done_part.state.k)
+                    if report is not None:
+                        report(config.batch_size * done_part.state.k)
+                    learning = None
+                if part is not None:
+                    learning = (part, worker.submit(_learn, part, rollout), rollout)
+        finally:
+            if learning is not None:
+                learning[1].cancel()
+            if bar is not None:
+                bar.close()
+
+
+def _rollout(part: _Group) -> dict[str, Any]:
+    """``num_steps`` steps of every env of the group; only the policy mean runs per step."""
+    state, envs = part.state, part.envs
+    config = state.configs[0]
+    k_trials, n_envs, steps = state.k, state.e, config.num_steps
+    obs_dim, act_dim = state.obs_raw.shape[-1], state.agent.actor_logstd.shape[-1]
+    low = envs.single_action_space.low.astype(np.float64)
+    high = envs.single_action_space.high.astype(np.float64)
+    frac = 1.0 - state.iteration / config.num_iterations if config.anneal_lr else 1.0
+    out: dict[str, Any] = {
+        "lrs": [frac * config.learning_rate, frac * config.sigma_learning_rate][: len(state.buffers)],
+        "obs": np.zeros((k_trials, steps, n_envs, obs_dim), np.float32),  # trial-major: [K, T * E] views
+        "actions": np.zeros((k_trials, steps, n_envs, act_dim), np.float32),
+        "rewards": np.zeros((k_trials, steps, n_envs)),
+        "terminated": np.zeros((k_trials, steps, n_envs), bool),
+        "truncated": np.zeros((k_trials, steps, n_envs), bool),
+        "final_obs": np.zeros((k_trials, steps, n_envs, obs_dim), np.float32),
+        "finished": [[] for _ in range(k_trials)],
+    }
+    std = state.action_std()
+    obs = part.obs
+    for t in range(steps):
+        out["obs"][:, t] = obs
+        with torch.no_grad():
+            mean = state.agent.actor_mean(torch.from_numpy(obs)).numpy()
+        noise = np.stack([rng.standard_normal((n_envs, act_dim)) for rng in state.action_rngs])
+        action = mean + std * noise
+        out["actions"][:, t] = action
+        raw_next, reward, terminated, truncated, info = envs.step(
+            np.clip(action, low, high).reshape(k_trials * n_envs, act_dim)
+        )
+        raw_next = raw_next.reshape(k_trials, n_envs, obs_dim)
+        reward = reward.reshape(k_trials, n_envs)
+        terminated = terminated.reshape(k_trials, n_envs)
+        truncated = truncated.reshape(k_trials, n_envs)
+        state.global_step += n_envs
+        state.episode_return += reward
+        state.episode_length += 1
+        done = terminated | truncated
+        if config.reward_scale != 1.0:
+            reward = reward * config.reward_scale
+        if state.return_rms is not None:
+            state.discounted_return = state.discounted_return * config.gamma + reward
+            state.return_rms.update(state.discounted_return)
+            scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
+            reward = np.clip(reward / scale, -config.clip_reward, config.clip_reward)
+            state.discounted_return[done] = 0.0
+        out["rewards"][:, t] = reward
+        out["terminated"][:, t] = terminated
+        if state.obs_rms is not None:
+            state.obs_rms.update(raw_next)
+        if truncated.any():
+            final = np.zeros((k_trials, n_envs, obs_dim))
+            for j in np.flatnonzero(truncated):
+                final[j // n_envs, j % n_envs] = info["final_obs"][j]
+            out["final_obs"][:, t][truncated] = normalise_obs(final, state.obs_rms, config.clip_obs)[
+                truncated
+            ]
+            out["truncated"][:, t] = truncated
+        for k, i in zip(*np.nonzero(done), strict=True):
+            ret, length = float(state.episode_return[k, i]), int(state.episode_length[k, i])
+            state.episodes[k].append((state.global_step, ret, length))
+            out["finished"][k].append(ret)
+        state.episode_return[done] = 0.0
+        state.episode_length[done] = 0
+        state.obs_raw = raw_next
+        obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)
+    part.obs = obs
+    return out
+
+
+def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
+    """Critics on the whole rollout at once, the advantages, then the PPO update (runs in the worker thread)."""
+    state = part.state
+    config = state.configs[0]
+    k_trials, n_envs, steps = state.k, state.e, config.num_steps
+    rows = steps * n_envs
+    flat_obs = torch.from_numpy(rollout["obs"].reshape(k_trials, rows, -1))
+    flat_act = torch.from_numpy(rollout["actions"].reshape(k_trials, rows, -1))
+    with torch.no_grad():
+        seen = pad_rows(torch.cat([flat_obs, torch.from_numpy(part.obs)], dim=1))  # S_0 .. S_T
+        values = state.agent.value(seen)[:, : rows + n_envs].numpy().astype(np.float64)
+        sigmas = _sigma(state, seen)[:, : rows + n_envs]
+        logp_old = state.agent.log_prob(pad_rows(flat_obs), pad_rows(flat_act))[:, :rows]
+        final_v = final_s = np.zeros((k_trials, rows))
+        if rollout["truncated"].any():
+            final_in = pad_rows(torch.from_numpy(rollout["final_obs"].reshape(k_trials, rows, -1)))
+            final_v = state.agent.value(final_in)[:, :rows].numpy().astype(np.float64)
+            final_s = _sigma(state, final_in)[:, :rows]
+
+    def time_major(x: np.ndarray, length: int = steps) -> np.ndarray:  # [K, length * E] -> [length, K, E]
+        return x.reshape(k_trials, length, n_envs).transpose(1, 0, 2)
+
+    targets = compute_advantages(
+        rollout["rewards"].transpose(1, 0, 2),
+        rollout["terminated"].transpose(1, 0, 2),
+        rollout["truncated"].transpose(1, 0, 2),
+        time_major(values, steps + 1),
+        time_major(final_v),
+        time_major(sigmas, steps + 1),
+        time_major(final_s),
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        variance_lambda=config.variance_lambda,
+        psi=state.psi,
+    )
+
+    def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E] -> [K, T * E] float32
+        return torch.from_numpy(np.ascontiguousarray(x.transpose(1, 0, 2), np.float32)).flatten(1)
+
+    old_values = values.reshape(k_trials, steps + 1, n_envs)[:, :steps]
+    old_sigmas = sigmas.reshape(k_trials, steps + 1, n_envs)[:, :steps]
+    stats = _update(
+        config,
+        state,
+        rollout["lrs"],
+        flat_obs,
+        flat_act,
+        logp_old,
+        torch.from_numpy(old_values.reshape(k_trials, rows).astype(np.float32)),
+        trial_major(targets["advantages"]),
+        trial_major(targets["value_targets"]),
+        trial_major(targets["sigma_targets"]),
+    )
+    value_targets = targets["value_targets"].transpose(1, 0, 2)
+    sigma_targets = targets["sigma_targets"].transpose(1, 0, 2)
+    stats["explained_variance_value"] = np.array(
+        [explained_variance(old_values[k], value_targets[k]) for k in range(k_trials)]
+    )
+    stats["explained_variance_sigma"] = np.array(
+        [
+            explained_variance(old_sigmas[k], sigma_targets[k]) if state.sigma is not None else float("nan")
+            for k in range(k_trials)
+        ]
+    )
+    return stats
+
+
+def _finish(
+    part: _Group, rollout: dict[str, Any], stats: dict[str, Any], parts: list[_Group], end: int
+) -> None:
+    """Metrics of the iteration that just ended; checkpoints once every group has reached the same iteration."""
+    state = part.state
+    config = state.configs[0]
+    state.iteration += 1
+    part.done_this_call += 1
+    now = time.perf_counter()
+    elapsed, part.last_time = now - part.last_time, now
+    for k in range(state.k):
+        recent = [r for _, r, _ in state.episodes[k][-SCORE_WINDOW:]]
+        finished = rollout["finished"][k]
+        row = {
+            "iteration": state.iteration,
+            "global_step": state.global_step,
+            "episodic_return": float(np.mean(finished)) if finished else float("nan"),
+            "score": float(np.mean(recent)) if recent else float("nan"),
+            "episodes": len(state.episodes[k]),
+            "learning_rate": rollout["lrs"][0],
+            "steps_per_second": config.batch_size / elapsed,
+            **{name: float(values[k]) for name, values in stats.items()},
+        }
+        state.metrics[k].append([float(row[name]) for name in METRICS])
+        if part.folders:
+            for name in METRICS[2:]:
+                if math.isfinite(row[name]):
+                    part.folders[k].writer.add_scalar(f"safe_ppo/{name}", row[name], state.global_step)
+    last = state.iteration == config.num_iterations
+    if part.folders and (last or state.iteration == end or state.iteration % config.checkpoint_every == 0):
+        # taken now, before this group's next rollout changes it; written when every group has its own
+        snapshots = get_snapshots(part.envs)
+        part.pending = [
+            state.checkpoint(k, snapshots[k * state.e : (k + 1) * state.e], finished=last)
+            for k in range(state.k)
+        ]
+        ready = [p for p in parts if p.pending is not None]
+        if len(ready) == len(parts) and len({int(p.pending[0]["iteration"]) for p in ready}) == 1:
+            for p in parts:
+                for folder, ckpt in zip(p.folders, p.pending, strict=True):
+                    folder.write(ckpt, METRICS, ckpt["metrics"].tolist(), _episode_rows(ckpt))
+                p.pending = None
+
+
+def _episode_rows(ckpt: dict[str, Any]) -> list[tuple[int, float, int]]:
+    return [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
 
 
 def _restore(state: _Trials, ckpts: list[dict[str, Any]], envs: gym.vector.VectorEnv) -> None:
@@ -653,198 +925,6 @@ def _restore(state: _Trials, ckpts: list[dict[str, Any]], envs: gym.vector.Vecto
         state.episode_return[:] = 0.0
         state.episode_length[:] = 0
         state.discounted_return[:] = 0.0
-
-
-def _loop(
-    state: _Trials,
-    envs: gym.vector.VectorEnv,
-    folders: list[TrialFolder],
-    progress: bool | Callable[[int], None],
-    max_iterations: int | None,
-    until: int | None,
-) -> None:
-    config = state.configs[0]
-    k_trials, n_envs, steps = state.k, state.e, config.num_steps
-    obs_dim, act_dim = state.obs_raw.shape[-1], state.agent.actor_logstd.shape[-1]
-    low = envs.single_action_space.low.astype(np.float64)
-    high = envs.single_action_space.high.astype(np.float64)
-    end = config.num_iterations if until is None else until
-    bar = None
-    if progress is True:
-        from tqdm.auto import tqdm
-
-        total = config.num_iterations * config.batch_size * k_trials
-        bar = tqdm(total=total, initial=state.global_step * k_trials, unit="step")
-    report = progress if callable(progress) else None
-
-    # rollout buffers, trial-major so that [K, T * E, ...] views are free
-    obs_buf = np.zeros((k_trials, steps, n_envs, obs_dim), np.float32)
-    act_buf = np.zeros((k_trials, steps, n_envs, act_dim), np.float32)
-    rew_buf = np.zeros((k_trials, steps, n_envs))
-    term_buf = np.zeros((k_trials, steps, n_envs), bool)
-    trunc_buf = np.zeros((k_trials, steps, n_envs), bool)
-    final_obs_buf = np.zeros((k_trials, steps, n_envs, obs_dim), np.float32)
-
-    obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
-    done_this_call = 0
-    try:
-        while state.iteration < end:
-            if max_iterations is not None and done_this_call >= max_iterations:
-                break
-            start = time.perf_counter()
-            frac = 1.0 - state.iteration / config.num_iterations if config.anneal_lr else 1.0
-            lrs = [frac * config.learning_rate, frac * config.sigma_learning_rate][: len(state.buffers)]
-            std = state.action_std()
-            finished: list[list[float]] = [[] for _ in range(k_trials)]
-            trunc_buf[:] = False
-            final_obs_buf[:] = 0.0
-
-            # ---- rollout: only the policy mean runs per step; values and log-probs are batched afterwards
-            for t in range(steps):
-                obs_buf[:, t] = obs
-                with torch.no_grad():
-                    mean = state.agent.actor_mean(torch.from_numpy(obs)).numpy()
-                noise = np.stack([rng.standard_normal((n_envs, act_dim)) for rng in state.action_rngs])
-                action = mean + std * noise
-                act_buf[:, t] = action
-                raw_next, reward, terminated, truncated, info = envs.step(
-                    np.clip(action, low, high).reshape(k_trials * n_envs, act_dim)
-                )
-                raw_next = raw_next.reshape(k_trials, n_envs, obs_dim)
-                reward = reward.reshape(k_trials, n_envs)
-                terminated = terminated.reshape(k_trials, n_envs)
-                truncated = truncated.reshape(k_trials, n_envs)
-                state.global_step += n_envs
-                state.episode_return += reward
-                state.episode_length += 1
-                done = terminated | truncated
-                if config.reward_scale != 1.0:
-                    reward = reward * config.reward_scale
-                if state.return_rms is not None:
-                    state.discounted_return = state.discounted_return * config.gamma + reward
-                    state.return_rms.update(state.discounted_return)
-                    scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
-                    reward = np.clip(reward / scale, -config.clip_reward, config.clip_reward)
-                    state.discounted_return[done] = 0.0
-                rew_buf[:, t] = reward
-                term_buf[:, t] = terminated
-                if state.obs_rms is not None:
-                    state.obs_rms.update(raw_next)
-                if truncated.any():
-                    final = np.zeros((k_trials, n_envs, obs_dim))
-                    for j in np.flatnonzero(truncated):
-                        final[j // n_envs, j % n_envs] = info["final_obs"][j]
-                    normed = normalise_obs(final, state.obs_rms, config.clip_obs)
-                    final_obs_buf[:, t][truncated] = normed[truncated]
-                    trunc_buf[:, t] = truncated
-                for k, i in zip(*np.nonzero(done), strict=True):
-                    ret, length = float(state.episode_return[k, i]), int(state.episode_length[k, i])
-                    state.episodes[k].append((state.global_step, ret, length))
-                    finished[k].append(ret)
-                state.episode_return[done] = 0.0
-                state.episode_length[done] = 0
-                state.obs_raw = raw_next
-                obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)
-
-            # ---- critics and old log-probs on every observation of the rollout at once
-            rows = steps * n_envs
-            flat_obs = torch.from_numpy(obs_buf.reshape(k_trials, rows, obs_dim))
-            flat_act = torch.from_numpy(act_buf.reshape(k_trials, rows, act_dim))
-            with torch.no_grad():
-                seen = pad_rows(torch.cat([flat_obs, torch.from_numpy(obs)], dim=1))
-                values = state.agent.value(seen)[:, : rows + n_envs].numpy().astype(np.float64)
-                sigmas = _sigma(state, seen)[:, : rows + n_envs]
-                logp_old = state.agent.log_prob(pad_rows(flat_obs), pad_rows(flat_act))[:, :rows]
-                final_v = final_s = np.zeros((k_trials, rows))
-                if trunc_buf.any():
-                    final_in = pad_rows(torch.from_numpy(final_obs_buf.reshape(k_trials, rows, obs_dim)))
-                    final_v = state.agent.value(final_in)[:, :rows].numpy().astype(np.float64)
-                    final_s = _sigma(state, final_in)[:, :rows]
-
-            def time_major(
-                x: np.ndarray, length: int = steps
-            ) -> np.ndarray:  # [K, length * E] -> [length, K, E]
-                return x.reshape(k_trials, length, n_envs).transpose(1, 0, 2)
-
-            targets = compute_advantages(
-                rew_buf.transpose(1, 0, 2),
-                term_buf.transpose(1, 0, 2),
-                trunc_buf.transpose(1, 0, 2),
-                time_major(values, steps + 1),
-                time_major(final_v),
-                time_major(sigmas, steps + 1),
-                time_major(final_s),
-                gamma=config.gamma,
-                gae_lambda=config.gae_lambda,
-                variance_lambda=config.variance_lambda,
-                psi=state.psi,
-            )
-
-            def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E] -> [K, T * E] float32
-                return torch.from_numpy(np.ascontiguousarray(x.transpose(1, 0, 2), np.float32)).flatten(1)
-
-            old_values = values.reshape(k_trials, steps + 1, n_envs)[:, :steps].reshape(k_trials, rows)
-            stats = _update(
-                config,
-                state,
-                lrs,
-                flat_obs,
-                flat_act,
-                logp_old,
-                torch.from_numpy(old_values.astype(np.float32)),
-                trial_major(targets["advantages"]),
-                trial_major(targets["value_targets"]),
-                trial_major(targets["sigma_targets"]),
-            )
-
-            state.iteration += 1
-            done_this_call += 1
-            elapsed = time.perf_counter() - start
-            value_targets = targets["value_targets"].transpose(1, 0, 2)
-            sigma_targets = targets["sigma_targets"].transpose(1, 0, 2)
-            old_sigmas = sigmas.reshape(k_trials, steps + 1, n_envs)[:, :steps]
-            for k in range(k_trials):
-                recent = [r for _, r, _ in state.episodes[k][-SCORE_WINDOW:]]
-                row = {
-                    "iteration": state.iteration,
-                    "global_step": state.global_step,
-                    "episodic_return": float(np.mean(finished[k])) if finished[k] else float("nan"),
-                    "score": float(np.mean(recent)) if recent else float("nan"),
-                    "episodes": len(state.episodes[k]),
-                    "learning_rate": lrs[0],
-                    "steps_per_second": config.batch_size / elapsed,
-                    "explained_variance_value": explained_variance(
-                        old_values[k].reshape(steps, n_envs), value_targets[k]
-                    ),
-                    "explained_variance_sigma": explained_variance(old_sigmas[k], sigma_targets[k])
-                    if state.sigma is not None
-                    else float("nan"),
-                    **{name: float(values_k[k]) for name, values_k in stats.items()},
-                }
-                state.metrics[k].append([float(row[name]) for name in METRICS])
-                if folders:
-                    for name in METRICS[2:]:
-                        if math.isfinite(row[name]):
-                            folders[k].writer.add_scalar(f"safe_ppo/{name}", row[name], state.global_step)
-            if bar is not None:
-                bar.update(config.batch_size * k_trials)
-                bar.set_postfix(score=f"{np.nanmean([m[-1][3] for m in state.metrics]):.1f}")
-            if report is not None:
-                report(config.batch_size * k_trials)
-            last = state.iteration == config.num_iterations
-            if folders and (last or state.iteration == end or state.iteration % config.checkpoint_every == 0):
-                snapshots = get_snapshots(envs)
-                for k, folder in enumerate(folders):
-                    trial_snaps = snapshots[k * n_envs : (k + 1) * n_envs]
-                    folder.write(
-                        state.checkpoint(k, trial_snaps, finished=last),
-                        METRICS,
-                        state.metrics[k],
-                        state.episodes[k],
-                    )
-    finally:
-        if bar is not None:
-            bar.close()
 
 
 def _sigma(state: _Trials, obs: torch.Tensor) -> np.ndarray:
