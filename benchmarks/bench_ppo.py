@@ -54,10 +54,17 @@ def measure_ours(trials: int, steps_per_trial: int, threads: int, groups: int | 
     from safevar.deep.safe_ppo import train_batch
 
     configs = trial_configs(trials, steps_per_trial, torch_threads=threads)
+    cpu = cpu_seconds()
     results = train_batch(configs, groups=groups)
+    cpu = cpu_seconds() - cpu
     loop_seconds = max(float(np.sum(configs[0].batch_size / r.metrics["steps_per_second"])) for r in results)
     steps = sum(int(r.metrics["global_step"][-1]) for r in results)
-    return {"rate": steps / loop_seconds, "seconds": loop_seconds, "steps": steps}
+    return {"rate": steps / loop_seconds, "seconds": loop_seconds, "steps": steps, "cpu_rate": steps / cpu}
+
+
+def cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)  # every thread of this process
+    return usage.ru_utime + usage.ru_stime
 
 
 def measure_ceiling(trials: int, steps_per_trial: int) -> dict:
@@ -70,12 +77,13 @@ def measure_ceiling(trials: int, steps_per_trial: int) -> dict:
     steps = config.num_iterations * config.num_steps
     actions = rng.uniform(low, high, (64, envs.num_envs, low.size))
     envs.reset(seed=list(range(envs.num_envs)))
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), cpu_seconds()
     for t in range(steps):
         envs.step(actions[t % 64])
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, cpu_seconds() - cpu
     envs.close()
-    return {"rate": steps * envs.num_envs / seconds, "seconds": seconds, "steps": steps * envs.num_envs}
+    total = steps * envs.num_envs
+    return {"rate": total / seconds, "seconds": seconds, "steps": total, "cpu_rate": total / cpu}
 
 
 def measure_profile(trials: int, steps_per_trial: int, threads: int) -> dict:
@@ -139,10 +147,12 @@ def cleanrl(script: str, python: str, total_steps: int) -> float:
     return float(rates[-1])  # cumulative over the whole loop
 
 
-def child(kind: str, trials: int, steps: int, threads: int) -> dict:
+def child(kind: str, trials: int, steps: int, threads: int, groups: int | None = None) -> dict:
     """Run one measurement in a fresh process; its result and its peak RSS."""
     command = [sys.executable, __file__, "--child", kind, "--trials", str(trials), "--steps", str(steps)]
     command += ["--threads", str(threads)]
+    if groups is not None:
+        command += ["--groups", str(groups)]
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     out = subprocess.run(command, capture_output=True, text=True, env=env, check=True).stdout
     return json.loads(out.strip().splitlines()[-1])
@@ -157,6 +167,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=1, help="interleaved repeats of every measurement")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the training process")
     parser.add_argument("--profile", action="store_true", help="also time the parts of one batch")
+    parser.add_argument("--groups", type=int, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--cleanrl", help="path to CleanRL's ppo_continuous_action.py (not shipped here)")
     parser.add_argument("--cleanrl-python", default=sys.executable, help="the Python that has CleanRL's deps")
     parser.add_argument("--cleanrl-steps", type=int, default=40_960, help="CleanRL's --total-timesteps")
@@ -165,28 +176,32 @@ def main() -> int:
 
     if args.child:
         fn = {"ours": measure_ours, "ceiling": measure_ceiling, "profile": measure_profile}[args.child]
-        extra = () if args.child == "ceiling" else (args.threads,)
-        out = fn(args.trials, args.steps, *extra)
+        if args.child == "ours":
+            out = measure_ours(args.trials, args.steps, args.threads, args.groups)
+        else:
+            out = fn(args.trials, args.steps, *(() if args.child == "ceiling" else (args.threads,)))
         out["rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(json.dumps(out))
         return 0
 
     runs: dict[str, list[dict]] = {}
-    plan = [("ceiling K=1", "ceiling", 1), ("ours K=1", "ours", 1)]
-    plan += [
-        (f"ceiling K={args.trials}", "ceiling", args.trials),
-        (f"ours K={args.trials}", "ours", args.trials),
-    ]
+    k = args.trials
+    plan = [("ceiling K=1", "ceiling", 1, None), ("ours K=1", "ours", 1, None)]
+    plan += [(f"ceiling K={k}", "ceiling", k, None), (f"ours K={k}", "ours", k, None)]
+    plan += [(f"ours K={k}, 1 group", "ours", k, 1)]
     start = time.perf_counter()
     for _ in range(args.repeats):
-        for label, kind, trials in plan:
-            runs.setdefault(label, []).append(child(kind, trials, args.steps, args.threads))
+        for label, kind, trials, groups in plan:
+            runs.setdefault(label, []).append(child(kind, trials, args.steps, args.threads, groups))
         if args.cleanrl:
             rate = cleanrl(args.cleanrl, args.cleanrl_python, args.cleanrl_steps)
-            runs.setdefault("CleanRL", []).append({"rate": rate, "rss_mb": float("nan")})
+            runs.setdefault("CleanRL", []).append(
+                {"rate": rate, "rss_mb": float("nan"), "cpu_rate": float("nan")}
+            )
     elapsed = time.perf_counter() - start
 
     rate = {label: statistics.median(r["rate"] for r in rs) for label, rs in runs.items()}
+    cpu_rate = {label: statistics.median(r["cpu_rate"] for r in rs) for label, rs in runs.items()}
     cleanrl_rate = rate.get("CleanRL", 1217.0)
     source = "measured" if "CleanRL" in rate else "recorded earlier on this machine, not re-run"
     print(
@@ -195,16 +210,20 @@ def main() -> int:
         f"steps/s ({source})"
     )
     print(
-        f"| {'measurement':<16} | {'steps/s':>8} | {'of ceiling':>10} | {'vs CleanRL':>10} | {'peak RSS MB':>11} |"
+        f"| {'measurement':<20} | {'steps/s':>8} | {'of ceiling':>10} | {'vs CleanRL':>10} | "
+        f"{'steps/CPU-s':>11} | {'of ceiling':>10} | {'peak RSS MB':>11} |"
     )
-    print(f"|{'-' * 18}|{'-' * 10}|{'-' * 12}|{'-' * 12}|{'-' * 13}|")
+    print(f"|{'-' * 22}|{'-' * 10}|{'-' * 12}|{'-' * 12}|{'-' * 13}|{'-' * 12}|{'-' * 13}|")
     for label, rs in runs.items():
-        trials = label.split("K=")[-1] if "K=" in label else None
-        ceiling = rate.get(f"ceiling K={trials}") if trials else None
-        share = f"{rate[label] / ceiling:.0%}" if ceiling and label.startswith("ours") else "-"
+        trials = label.split("K=")[-1].split(",")[0] if "K=" in label else None
+        ceiling = f"ceiling K={trials}" if trials else None
+        ours = ceiling is not None and label.startswith("ours")
+        share = f"{rate[label] / rate[ceiling]:.0%}" if ours else "-"
+        cpu_share = f"{cpu_rate[label] / cpu_rate[ceiling]:.0%}" if ours else "-"
         rss = max(r["rss_mb"] for r in rs)
         print(
-            f"| {label:<16} | {rate[label]:>8.0f} | {share:>10} | {rate[label] / cleanrl_rate:>9.2f}x | {rss:>11.0f} |"
+            f"| {label:<20} | {rate[label]:>8.0f} | {share:>10} | {rate[label] / cleanrl_rate:>9.2f}x | "
+            f"{cpu_rate[label]:>11.0f} | {cpu_share:>10} | {rss:>11.0f} |"
         )
     if args.profile:
         prof = child("profile", args.trials, args.steps, args.threads)

@@ -203,3 +203,18 @@ def test_reward_scale_scales_what_the_critics_see():
     # ... but the value loss, in squared reward units, is about 1e4 times smaller
     ratio = one.metrics["value_loss"][0] / small.metrics["value_loss"][0]
     assert ratio > 1e3, ratio
+
+
+def test_version_1_checkpoints_evaluate_but_do_not_resume(tmp_path):
+    # version 1 (before batching) stored the same tensor names and nn.Linear shapes
+    from safevar.deep.safe_ppo import evaluate
+
+    config = dataclasses.replace(TINY, total_steps=128)
+    train(config, run_dir=tmp_path)
+    ckpt = load_checkpoint(tmp_path / CHECKPOINT_NAME)
+    assert ckpt["agent"]["critic.0.weight"].shape == (config.hidden_size, 3)  # [out, in], as nn.Linear
+    old = {**ckpt, "version": 1}
+    torch.save(old, tmp_path / CHECKPOINT_NAME)
+    np.testing.assert_array_equal(evaluate(old, episodes=2, num_envs=2), evaluate(ckpt, episodes=2, num_envs=2))
+    with pytest.raises(ValueError, match="older safevar"):
+        train(config, run_dir=tmp_path, resume=True)

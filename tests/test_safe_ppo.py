@@ -9,10 +9,11 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
-from safevar.cli import main
-from safevar.deep.safe_ppo import (
+torch = pytest.importorskip("torch")  # the deep extra; without it these tests are skipped, not broken
+
+from safevar.cli import main  # noqa: E402 - after the importorskip
+from safevar.deep.safe_ppo import (  # noqa: E402
     CHECKPOINT_NAME,
     METRICS,
     Config,
