@@ -54,7 +54,14 @@ Each trial has its own networks, Adam moments and step counter, gradient-norm cl
 normalisers, random generators (network init from ``torch.Generator().manual_seed(seed)``; action noise and
 minibatch order from ``numpy.random.SeedSequence(seed)``) and envs (trial k's env i seeded ``seed + i``). Nothing
 mixes trials, so with ``torch_threads=1`` trial k of a batch gives the same numbers, bit for bit, as the same
-(psi, seed) trained alone (``tests/test_deep_batch.py``); the same config gives bit-identical results on CPU.
+(psi, seed) trained alone (``tests/test_deep_batch.py``; with 2 threads it also held in every check we ran, but
+that is not guaranteed, see :mod:`.networks`); the same config gives bit-identical results on CPU.
+
+Speed: per env step only the policy mean runs, once for all ``K x num_envs`` envs; the critics and old log-probs
+run once per rollout over all of it; the update is batched over the trials (one backward pass for all trials and
+networks, one Adam step per network buffer). ``train_batch`` pipelines two groups of trials: while one group's
+envs step in the main thread, the other group's update runs in a worker thread (torch and MuJoCo release the GIL),
+so a free second core takes the learning off the environment's critical path.
 Each trial writes a complete checkpoint (``checkpoint.pt`` in its folder: plain tensors and dicts, loaded with
 ``torch.load(weights_only=True)``): networks, optimiser moments, both normalisers, every random state, the current
 observations, the episode counters and the state of each env, so ``resume=True`` continues exactly where it
@@ -68,6 +75,7 @@ episodes in progress restart and the run is no longer bit-identical.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -80,6 +88,7 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict, config_to_dict
+from safevar.deep import batch
 from safevar.deep import checkpoint as ckpt_io
 from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
 from safevar.deep.envs import Snapshot, get_snapshots, make_env, set_snapshots, trial_seeds
@@ -423,81 +432,46 @@ def train_batch(
     the folder :func:`train` writes, and its numbers equal those of ``train(configs[k])`` (see the module
     docstring). ``resume`` continues every trial from its checkpoint; ``progress`` gets the steps of all trials;
     ``groups`` (default 2 when K > 1) splits the trials into that many groups, each with its own vector env
-    and batched networks, pipelined: while one group's envs step, the previous group's update runs in a second
-    thread, so env stepping and learning use both cores. It changes the wall-clock time, never the numbers. The
+    and batched networks, pipelined (:func:`safevar.deep.batch.run_pipelined`): while one group's envs step, the
+    previous group's update runs in a second thread. It changes the wall-clock time, never the numbers. The
     other arguments are as in :func:`train`.
     """
     configs = list(configs)
-    check(len(configs) >= 1, "train_batch needs at least one config")
-    shared = [dataclasses.replace(c, psi=0.0, seed=0) for c in configs]
-    for config, same in zip(configs, shared, strict=True):
-        if same != shared[0]:
-            fields = [
-                f.name
-                for f in dataclasses.fields(Config)
-                if getattr(same, f.name) != getattr(shared[0], f.name)
-            ]
-            raise ValueError(
-                f"configs of one batch may differ only in psi and seed, not in {', '.join(fields)}"
-            )
-        check(config.psi >= 0, "psi must be >= 0")
-    paths = None if run_dirs is None else [Path(d) for d in run_dirs]
-    if paths is not None:
-        check(
-            len(paths) == len(configs),
-            f"{len(configs)} configs need {len(configs)} run_dirs, got {len(paths)}",
-        )
-        check(len(set(paths)) == len(paths), "every trial of a batch needs its own run_dir")
-    torch.set_num_threads(configs[0].torch_threads)
-    ckpts = _load_for_resume(configs, paths) if resume else None
-    if ckpts is not None:
-        ckpts = _catch_up(configs, paths, ckpts)  # type: ignore[arg-type]
+    batch.check_batch(configs)
+    paths = batch.check_run_dirs(run_dirs, len(configs))
     n_groups = (2 if len(configs) > 1 else 1) if groups is None else groups
     check(n_groups >= 1, f"groups must be >= 1, got {n_groups}")
+    torch.set_num_threads(configs[0].torch_threads)
+    ckpts = None
+    if resume:
+        if paths is None:
+            raise FileNotFoundError("nothing to resume: no run_dir given")
+        ckpts = [_load_for_resume(config, path) for config, path in zip(configs, paths, strict=True)]
+
+        def advance(lagging: list[int], iteration: int) -> None:
+            pick = [configs[k] for k in lagging], [paths[k] for k in lagging], [ckpts[k] for k in lagging]
+            _run(*pick, False, None, until=iteration)
+
+        ckpts = batch.catch_up(ckpts, advance, lambda k: load_checkpoint(paths[k] / CHECKPOINT_NAME))
     return _run(configs, paths, ckpts, progress, max_iterations, groups=n_groups)
 
 
-def _load_for_resume(configs: list[Config], paths: list[Path] | None) -> list[dict[str, Any]]:
-    if paths is None:
-        raise FileNotFoundError("nothing to resume: no run_dir given")
-    ckpts = []
-    for config, path in zip(configs, paths, strict=True):
-        ckpt_path = path / CHECKPOINT_NAME
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {path}")
-        ckpt = load_checkpoint(ckpt_path)
-        if ckpt["version"] != CHECKPOINT_VERSION:
-            raise ValueError(f"{ckpt_path} was written by an older safevar: it can be evaluated, not resumed")
-        try:
-            saved = config_from_dict(Config, ckpt["config"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{ckpt_path} has no valid config ({exc})") from None
-        if saved != config:
-            raise ValueError(
-                f"{ckpt_path} was written by a different config; resume with the run's own config.json"
-            )
-        ckpts.append(ckpt)
-    return ckpts
-
-
-def _catch_up(configs: list[Config], paths: list[Path], ckpts: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Bring trials whose checkpoint lags (a kill between two trials' writes) up to the others' iteration."""
-    while len({int(c["iteration"]) for c in ckpts}) > 1:
-        iterations = [int(c["iteration"]) for c in ckpts]
-        low = min(iterations)
-        target = min(i for i in iterations if i > low)
-        lagging = [k for k, i in enumerate(iterations) if i == low]
-        _run(
-            [configs[k] for k in lagging],
-            [paths[k] for k in lagging],
-            [ckpts[k] for k in lagging],
-            False,
-            None,
-            until=target,
+def _load_for_resume(config: Config, path: Path) -> dict[str, Any]:
+    ckpt_path = path / CHECKPOINT_NAME
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {path}")
+    ckpt = load_checkpoint(ckpt_path)
+    if ckpt["version"] != CHECKPOINT_VERSION:
+        raise ValueError(f"{ckpt_path} was written by an older safevar: it can be evaluated, not resumed")
+    try:
+        saved = config_from_dict(Config, ckpt["config"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{ckpt_path} has no valid config ({exc})") from None
+    if saved != config:
+        raise ValueError(
+            f"{ckpt_path} was written by a different config; resume with the run's own config.json"
         )
-        for k in lagging:
-            ckpts[k] = load_checkpoint(paths[k] / CHECKPOINT_NAME)
-    return ckpts
+    return ckpt
 
 
 class _Trials:
@@ -614,35 +588,35 @@ def _run(
     until: int | None = None,
     groups: int = 1,
 ) -> list[Result]:
-    """Train the trials in ``groups`` groups: while one group's envs step, the previous group learns."""
     config = configs[0]
-    bounds = np.linspace(0, len(configs), min(groups, len(configs)) + 1).round().astype(int)
-    parts = [_Group() for _ in bounds[:-1]]
     end = config.num_iterations if until is None else until
+    parts: list[_Group] = []
     try:
-        for part, a, b in zip(parts, bounds[:-1], bounds[1:], strict=True):
-            part.open(
-                configs[a:b], None if paths is None else paths[a:b], None if ckpts is None else ckpts[a:b]
-            )
-        _schedule(parts, end, progress, max_iterations)
+        for part in batch.split(len(configs), groups):
+            parts.append(_Group(configs[part], paths and paths[part], ckpts and ckpts[part], end))
+        k_all = len(configs)
+        batch.run_pipelined(
+            parts,
+            end=end,
+            max_iterations=max_iterations,
+            progress=progress,
+            total_steps=config.num_iterations * config.batch_size * k_all,
+            initial_steps=parts[0].state.global_step * k_all,
+        )
     finally:
-        for part in parts:
-            part.close()
-    return [
-        part.state.result(k, part.paths[k] if part.paths else None)
-        for part in parts
-        for k in range(part.state.k)
-    ]
+        for group in parts:
+            group.close()
+    return [g.state.result(k, g.paths[k] if g.paths else None) for g in parts for k in range(g.state.k)]
 
 
 class _Group:
-    """Trials that share one vector env and one set of batched networks; the unit of the pipeline."""
+    """Trials that share one vector env and one set of batched networks (:class:`safevar.deep.batch.Group`)."""
 
-    def open(
-        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None
+    def __init__(
+        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None, end: int
     ) -> None:
         config = configs[0]
-        self.paths = paths
+        self.paths, self.end = paths, end
         self.folders: list[TrialFolder] = []
         self.envs = make_vector_env(config, len(configs) * config.num_envs)
         obs_dim = int(np.prod(self.envs.single_observation_space.shape))
@@ -665,62 +639,28 @@ class _Group:
         self.obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
         self.done_this_call = 0
         self.last_time = time.perf_counter()
-        self.pending: list[dict[str, Any]] | None = None
+
+    @property
+    def iteration(self) -> int:
+        return self.state.iteration
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.state.configs[0].batch_size * self.state.k
+
+    def rollout(self) -> dict[str, Any]:
+        return _rollout(self)
+
+    def learn(self, rollout: dict[str, Any]) -> dict[str, Any]:
+        return _learn(self, rollout)
+
+    def finish(self, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
+        return _finish(self, rollout, stats)
 
     def close(self) -> None:
-        if hasattr(self, "envs"):
-            self.envs.close()
-        for folder in getattr(self, "folders", []):
+        self.envs.close()
+        for folder in self.folders:
             folder.close()
-
-
-def _schedule(
-    parts: list[_Group], end: int, progress: bool | Callable[[int], None], max_iterations: int | None
-) -> None:
-    """Round-robin over the groups: the main thread steps group g's envs while a worker thread runs the
-    update of the group before it (torch releases the GIL, MuJoCo too), then waits for it. No group depends on
-    another, so the pipeline changes the wall-clock time only, never the numbers."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    config = parts[0].state.configs[0]
-    k_all = sum(p.state.k for p in parts)
-    bar = None
-    if progress is True:
-        from tqdm.auto import tqdm
-
-        total = config.num_iterations * config.batch_size * k_all
-        bar = tqdm(total=total, initial=parts[0].state.global_step * k_all, unit="step")
-    report = progress if callable(progress) else None
-
-    def wanted(part: _Group) -> bool:
-        return part.state.iteration < end and (max_iterations is None or part.done_this_call < max_iterations)
-
-    learning: tuple[_Group, Any, Any] | None = None
-    with ThreadPoolExecutor(max_workers=1) as worker:
-        try:
-            while True:
-                active = [p for p in parts if wanted(p)]
-                if not active and learning is None:
-                    break
-                # the group that is furthest behind goes next (not the one learning): they stay a rollout apart
-                ready = [p for p in active if learning is None or p is not learning[0]]
-                part = min(ready, key=lambda p: p.state.iteration) if ready else None
-                rollout = _rollout(part) if part is not None else None
-                if learning is not None:
-                    done_part, future, done_rollout = learning
-                    _finish(done_part, done_rollout, future.result(), parts, end)
-                    if bar is not None:
-                        bar.update(config.batch_size * done_part.state.k)
-                    if report is not None:
-                        report(config.batch_size * done_part.state.k)
-                    learning = None
-                if part is not None:
-                    learning = (part, worker.submit(_learn, part, rollout), rollout)
-        finally:
-            if learning is not None:
-                learning[1].cancel()
-            if bar is not None:
-                bar.close()
 
 
 def _rollout(part: _Group) -> dict[str, Any]:
@@ -861,10 +801,8 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
     return stats
 
 
-def _finish(
-    part: _Group, rollout: dict[str, Any], stats: dict[str, Any], parts: list[_Group], end: int
-) -> None:
-    """Metrics of the iteration that just ended; checkpoints once every group has reached the same iteration."""
+def _finish(part: _Group, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
+    """Metrics of the iteration that just ended; the trials' checkpoints (taken now) if one is due."""
     state = part.state
     config = state.configs[0]
     state.iteration += 1
@@ -890,19 +828,18 @@ def _finish(
                 if math.isfinite(row[name]):
                     part.folders[k].writer.add_scalar(f"safe_ppo/{name}", row[name], state.global_step)
     last = state.iteration == config.num_iterations
-    if part.folders and (last or state.iteration == end or state.iteration % config.checkpoint_every == 0):
-        # taken now, before this group's next rollout changes it; written when every group has its own
-        snapshots = get_snapshots(part.envs)
-        part.pending = [
-            state.checkpoint(k, snapshots[k * state.e : (k + 1) * state.e], finished=last)
-            for k in range(state.k)
-        ]
-        ready = [p for p in parts if p.pending is not None]
-        if len(ready) == len(parts) and len({int(p.pending[0]["iteration"]) for p in ready}) == 1:
-            for p in parts:
-                for folder, ckpt in zip(p.folders, p.pending, strict=True):
-                    folder.write(ckpt, METRICS, ckpt["metrics"].tolist(), _episode_rows(ckpt))
-                p.pending = None
+    if not part.folders or not (
+        last or state.iteration == part.end or state.iteration % config.checkpoint_every == 0
+    ):
+        return None
+    snapshots = get_snapshots(part.envs)  # now, before this group's next rollout moves its envs
+    ckpts = [
+        state.checkpoint(k, snapshots[k * state.e : (k + 1) * state.e], finished=last) for k in range(state.k)
+    ]
+    return [
+        functools.partial(folder.write, ckpt, METRICS, ckpt["metrics"].tolist(), _episode_rows(ckpt))
+        for folder, ckpt in zip(part.folders, ckpts, strict=True)
+    ]
 
 
 def _episode_rows(ckpt: dict[str, Any]) -> list[tuple[int, float, int]]:
