@@ -619,6 +619,16 @@ class _Group:
         self.paths, self.end = paths, end
         self.folders: list[TrialFolder] = []
         self.envs = make_vector_env(config, len(configs) * config.num_envs)
+        try:
+            self._start(configs, paths, ckpts)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(
+        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None
+    ) -> None:
+        config = configs[0]
         obs_dim = int(np.prod(self.envs.single_observation_space.shape))
         act_dim = int(np.prod(self.envs.single_action_space.shape))
         self.state = state = _Trials(configs, obs_dim, act_dim)
