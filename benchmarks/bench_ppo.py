@@ -10,7 +10,8 @@ Every measurement runs in a fresh process (so its peak RSS is its own), one afte
 * **ceiling**: the same vector layout (one Gymnasium ``SyncVectorEnv`` of ``trials x num_envs`` HalfCheetah-v5 envs,
   same wrappers, same-step autoreset), stepped with uniformly random actions and no learning, for the same number of
   steps; the rate ours could reach if learning cost nothing.
-* **ours**: ``train_batch`` of ``trials`` configs (the default config, psi alternating 0 and 0.15, seeds 1, 2, ...),
+* **ours**: ``train_batch`` of ``trials`` configs (the default config, psi alternating 0 and 0.15, seeds 1, 2, ...;
+  one group, and for K > 1 also two pipelined groups),
   rate = steps summed over the trials / wall-clock time of the training loop (CleanRL's ``SPS`` definition: env
   creation and imports excluded, rollout and update included).
 * **CleanRL** (optional): its ``ppo_continuous_action.py`` with its defaults on HalfCheetah-v4, its last ``SPS``.
@@ -187,8 +188,8 @@ def main() -> int:
     runs: dict[str, list[dict]] = {}
     k = args.trials
     plan = [("ceiling K=1", "ceiling", 1, None), ("ours K=1", "ours", 1, None)]
-    plan += [(f"ceiling K={k}", "ceiling", k, None), (f"ours K={k}", "ours", k, None)]
-    plan += [(f"ours K={k}, 1 group", "ours", k, 1)]
+    plan += [(f"ceiling K={k}", "ceiling", k, None), (f"ours K={k}", "ours", k, 1)]
+    plan += [(f"ours K={k}, 2 groups", "ours", k, 2)]
     start = time.perf_counter()
     for _ in range(args.repeats):
         for label, kind, trials, groups in plan:

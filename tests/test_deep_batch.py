@@ -59,7 +59,7 @@ def test_trial_of_a_batch_equals_the_same_trial_alone(env):
     # InvertedPendulum terminates early, Pendulum is cut by the time limit: both bootstrap paths are exercised
     base = dataclasses.replace(TINY, env=env)
     configs = [dataclasses.replace(base, psi=psi, seed=seed) for psi in (0.0, 0.15, 1.0) for seed in (1, 2)]
-    batch = train_batch(configs)  # two pipelined groups of three trials
+    batch = train_batch(configs)
     for config, trial in zip(configs, batch, strict=True):
         assert trial.config == config
         assert_same_run(trial, train(config))
@@ -96,9 +96,9 @@ def test_killed_batch_resumes_to_the_same_numbers(tmp_path):
     ]
     whole = train_batch(configs)
     dirs = [tmp_path / f"trial-{k}" for k in range(len(configs))]
-    train_batch(configs, run_dirs=dirs, max_iterations=2)
+    train_batch(configs, run_dirs=dirs, max_iterations=2, groups=2)  # pipelined, killed
     assert all(load_checkpoint(d / CHECKPOINT_NAME)["iteration"] == 2 for d in dirs)
-    resumed = train_batch(configs, run_dirs=dirs, resume=True)
+    resumed = train_batch(configs, run_dirs=dirs, resume=True, groups=2)
     for a, b in zip(whole, resumed, strict=True):
         assert_same_run(a, b)
     for d in dirs:  # every trial folder is a complete single-trial run folder
@@ -215,6 +215,8 @@ def test_version_1_checkpoints_evaluate_but_do_not_resume(tmp_path):
     assert ckpt["agent"]["critic.0.weight"].shape == (config.hidden_size, 3)  # [out, in], as nn.Linear
     old = {**ckpt, "version": 1}
     torch.save(old, tmp_path / CHECKPOINT_NAME)
-    np.testing.assert_array_equal(evaluate(old, episodes=2, num_envs=2), evaluate(ckpt, episodes=2, num_envs=2))
+    np.testing.assert_array_equal(
+        evaluate(old, episodes=2, num_envs=2), evaluate(ckpt, episodes=2, num_envs=2)
+    )
     with pytest.raises(ValueError, match="older safevar"):
         train(config, run_dir=tmp_path, resume=True)

@@ -59,9 +59,9 @@ that is not guaranteed, see :mod:`.networks`); the same config gives bit-identic
 
 Speed: per env step only the policy mean runs, once for all ``K x num_envs`` envs; the critics and old log-probs
 run once per rollout over all of it; the update is batched over the trials (one backward pass for all trials and
-networks, one Adam step per network buffer). ``train_batch`` pipelines two groups of trials: while one group's
-envs step in the main thread, the other group's update runs in a worker thread (torch and MuJoCo release the GIL),
-so a free second core takes the learning off the environment's critical path.
+networks, one Adam step per network buffer). ``train_batch(..., groups=2)`` pipelines two groups of trials: while
+one group's envs step in the main thread, the other group's update runs in a worker thread (torch and MuJoCo
+release the GIL), so a free second core can take the learning off the environment's critical path.
 Each trial writes a complete checkpoint (``checkpoint.pt`` in its folder: plain tensors and dicts, loaded with
 ``torch.load(weights_only=True)``): networks, optimiser moments, both normalisers, every random state, the current
 observations, the episode counters and the state of each env, so ``resume=True`` continues exactly where it
@@ -228,7 +228,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     # The authors' Safe PPO (REFERENCE.md): rewards x 0.01, no return normalisation, 256-wide networks, 5 epochs,
     # 8 envs x 2048 steps; psi in units of 0.01 x raw reward. Their minibatch size is not recorded: 32 minibatches
-    # (512 samples) are kept from the default.
+    # (512 samples) are kept from the default. A 200k-step HalfCheetah pilot did not learn with it (12 updates),
+    # while its reward units with the default sizes did (benchmarks/RESULTS.md).
     "paper": {
         "reward_scale": 0.01,
         "norm_reward": False,
@@ -431,15 +432,16 @@ def train_batch(
     Trial k writes ``run_dirs[k]`` (config.json, metrics.csv, episodes.csv, tensorboard/, checkpoint.pt), exactly
     the folder :func:`train` writes, and its numbers equal those of ``train(configs[k])`` (see the module
     docstring). ``resume`` continues every trial from its checkpoint; ``progress`` gets the steps of all trials;
-    ``groups`` (default 2 when K > 1) splits the trials into that many groups, each with its own vector env
-    and batched networks, pipelined (:func:`safevar.deep.batch.run_pipelined`): while one group's envs step, the
-    previous group's update runs in a second thread. It changes the wall-clock time, never the numbers. The
-    other arguments are as in :func:`train`.
+    ``groups`` (default 1) splits the trials into that many groups, each with its own vector env and batched
+    networks, pipelined (:func:`safevar.deep.batch.run_pipelined`): while one group's envs step, the previous
+    group's update runs in a second thread. It changes the wall-clock time, never the numbers; it can only help
+    when a core is free (on our shared 2-core machine it measured anywhere from 25% faster to 48% slower, and it
+    costs ~15% more CPU time per step). The other arguments are as in :func:`train`.
     """
     configs = list(configs)
     batch.check_batch(configs)
     paths = batch.check_run_dirs(run_dirs, len(configs))
-    n_groups = (2 if len(configs) > 1 else 1) if groups is None else groups
+    n_groups = 1 if groups is None else groups
     check(n_groups >= 1, f"groups must be >= 1, got {n_groups}")
     torch.set_num_threads(configs[0].torch_threads)
     ckpts = None
