@@ -160,7 +160,8 @@ def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys
     assert "seconds" not in json.dumps(combined)  # wall-clock figures live in timings.json only
     capsys.readouterr()
     assert main(["status", str(ray)]) == 0
-    assert "6 done, 0 running, 0 failed, 0 pending (6 jobs)" in capsys.readouterr().out
+    # 4 Safe AC points, and Safe PPO's 2 trials of its one psi as one batched job
+    assert "5 done, 0 running, 0 failed, 0 pending (5 jobs)" in capsys.readouterr().out
     assert main(["report", str(one), "--reps", "200"]) == 0
     report = (one / "report.md").read_text()
     assert "across-trial std" in report and "psi = 0.1, lr_sigma = 0.01" in report and "p = " in report
@@ -241,7 +242,10 @@ def test_a_killed_ray_worker_is_retried_from_its_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, capsys):
-    path = write(tmp_path, "name = 'resume'\n" + PPO.format(trials=2, steps=128 * 8, psis="[0.0, 0.15]"))
+    # one trial per psi, so that each psi is a job of its own: four jobs
+    path = write(
+        tmp_path, "name = 'resume'\n" + PPO.format(trials=1, steps=128 * 8, psis="[0.0, 0.05, 0.1, 0.15]")
+    )
     out = tmp_path / "out"
     process = sweep_process(path, out, "--workers", "1", start_new_session=True)
     states = out / "jobs" / "ppo"
@@ -262,7 +266,7 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, ca
     assert main(["sweep", str(path), "--out", str(out), "--resume", "--quiet", "--workers", "2"]) == 0
     assert all(p.read_bytes() == data for p, data in finished.items())  # finished jobs were not redone
     assert len(list(states.rglob("done.json"))) == 4 and no_partial_files(out)
-    other = write(tmp_path, path.read_text().replace("trials = 2", "trials = 3"), "other.toml")
+    other = write(tmp_path, path.read_text().replace("trials = 1", "trials = 2"), "other.toml")
     assert "different sweep" in one_line_error(capsys, ["sweep", str(other), "--out", str(out), "--resume"])
 
 

@@ -8,7 +8,7 @@ one new runner module plus one line in :data:`REGISTRY`.
 
 A *point* is one config of a grid (every field fixed, the trials included); a *job* is a batch of trials of one
 point. Tabular agents batch all the trials of a point in one compiled call, so a point is one job; Safe PPO splits
-a point into jobs of :attr:`Algorithm.trials_per_job` trials (one today).
+a point into jobs of :attr:`Algorithm.trials_per_job` trials (up to 20, each job one batch).
 """
 
 from __future__ import annotations

@@ -151,30 +151,33 @@ def read_run(out: Path) -> tuple[str, list[Point]] | None:
 JOBS_DIR = (
     ".jobs"  # the job state files of a train safe-ppo run (done markers; the trials' files stay as before)
 )
-# Trials per job. One today: each job calls safe_ppo.train once per trial. Batching K trials of a point in one
-# call is this number and the loop in run_job.
-TRIALS_PER_JOB = 1
+# Trials per job: up to 20 trials of a point (one psi) train in one process as one batch (the paper's 20
+# HalfCheetah trials of a psi are one job; a larger point is split into batches of 20).
+TRIALS_PER_JOB = 20
 
 
 def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[dict, dict]:
-    """The trials ``job.trials`` of one config: trial k trains with seed + k in ``workdir/trial-<k>``, from its
-    checkpoint when one is there (a retry after a crash), and is skipped when that checkpoint says it finished."""
-    from safevar.deep.safe_ppo import CHECKPOINT_NAME, load_checkpoint, train
+    """The trials ``job.trials`` of one config as one batch (:func:`safevar.deep.safe_ppo.train_batch`): trial k
+    trains with seed + k in ``workdir/trial-<k>``. A retry after a crash continues the batch from its checkpoints
+    (a batch checkpoints as a whole); a batch killed before every trial had its first checkpoint starts again, which
+    gives the same numbers; a finished batch is only read."""
+    import shutil
 
+    from safevar.deep.safe_ppo import CHECKPOINT_NAME, load_checkpoint, train_batch
+
+    configs = [dataclasses.replace(config, seed=config.seed + k) for k in job.trials]
+    paths = [workdir / f"trial-{k}" for k in job.trials]
+    saved = [load_checkpoint(p / CHECKPOINT_NAME) if (p / CHECKPOINT_NAME).is_file() else None for p in paths]
     resumed: dict[str, int] = {}
-    runs = []
-    for k in job.trials:
-        trial_config = dataclasses.replace(config, seed=config.seed + k)
-        path = workdir / f"trial-{k}"
-        ckpt = path / CHECKPOINT_NAME
-        if ckpt.is_file():
-            saved = load_checkpoint(ckpt)
-            if not saved["finished"]:
-                resumed[str(k)] = int(saved["global_step"])
-                train(trial_config, run_dir=path, resume=True, progress=bool(progress))
-        else:
-            train(trial_config, run_dir=path, progress=bool(progress))
-        runs.append(load_trial(path))
+    if all(c is not None for c in saved):
+        if not all(c["finished"] for c in saved):
+            resumed = {str(k): int(c["global_step"]) for k, c in zip(job.trials, saved, strict=True)}
+            train_batch(configs, run_dirs=paths, resume=True, progress=bool(progress))
+    else:
+        for path in paths:  # an attempt that died before its first checkpoint: start the batch again
+            shutil.rmtree(path, ignore_errors=True)
+        train_batch(configs, run_dirs=paths, progress=bool(progress))
+    runs = [load_trial(path) for path in paths]
     length = min(len(r["score"]) for r in runs)
     arrays = {
         "steps": runs[0]["steps"][:length],
