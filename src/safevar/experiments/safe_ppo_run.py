@@ -174,8 +174,11 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
             resumed = {str(k): int(c["global_step"]) for k, c in zip(job.trials, saved, strict=True)}
             train_batch(configs, run_dirs=paths, resume=True, progress=bool(progress))
     else:
-        for path in paths:  # an attempt that died before its first checkpoint: start the batch again
-            shutil.rmtree(path, ignore_errors=True)
+        # An attempt that died before its first checkpoint: start the batch again. Its CSV files are rewritten
+        # whole at each checkpoint; only its TensorBoard events would be doubled. (The folder may also hold the
+        # job's own state files, so it is not removed.)
+        for path in paths:
+            shutil.rmtree(path / "tensorboard", ignore_errors=True)
         train_batch(configs, run_dirs=paths, progress=bool(progress))
     runs = [load_trial(path) for path in paths]
     length = min(len(r["score"]) for r in runs)
