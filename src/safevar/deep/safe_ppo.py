@@ -226,7 +226,7 @@ class Config:
 PRESETS: dict[str, dict[str, Any]] = {
     # CleanRL's ppo_continuous_action settings plus the variance critic: psi in normalised-reward units.
     "default": {},
-    # The authors' Safe PPO (REFERENCE.md): rewards x 0.01, no return normalisation, 256-wide networks, 5 epochs,
+    # The authors' Safe PPO (docs/background.md): rewards x 0.01, no return normalisation, 256-wide networks, 5 epochs,
     # 8 envs x 2048 steps; psi in units of 0.01 x raw reward. Their minibatch size is not recorded: 32 minibatches
     # (512 samples) are kept from the default. A 200k-step HalfCheetah pilot did not learn with it (12 updates),
     # while its reward units with the default sizes did (benchmarks/RESULTS.md).
