@@ -67,3 +67,19 @@ def test_the_frontier_preset_brings_safe_ac_near_the_frontier():
 
     preset = preset_overrides("safe-ac", "frontier", safe_ac.Config, {})
     assert distance(**preset) < 1.0 < distance()
+
+
+@pytest.mark.slow
+def test_the_frontier_preset_brings_safe_oc_near_the_frontier(tmp_path):
+    """On the bridge map, 10 trials at psi = 0 (temperature 1): the paper's rates end 3.4 below the frontier, the
+    preset 0.2."""
+
+    def distance(*flags):
+        out = tmp_path / f"run{len(flags)}"
+        rc = main(["train", "safe-oc", *flags, "--psi", "0", "--trials", "10", "--layout", "bridge",
+                   "--test-episodes", "1", "--out", str(out), "--quiet"])  # fmt: skip
+        assert rc == 0
+        (run,) = json.loads((out / "summary.json").read_text())["runs"]
+        return run["frontier_distance"]
+
+    assert distance("--preset", "frontier") < 1.0 < distance()

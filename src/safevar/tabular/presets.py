@@ -13,11 +13,11 @@ from typing import Any
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "safe-ac": {
         "paper": {},
-        "frontier": {"episodes": 20000, "lr_theta": 0.0001, "lr_critic": 0.05},
+        "frontier": {"episodes": 40000, "lr_theta": 0.0001, "lr_critic": 0.05, "lr_sigma": 0.005},
     },
     "safe-oc": {
         "paper": {},
-        "frontier": {"episodes": 20000, "lr_intra": 0.001},
+        "frontier": {"episodes": 20000, "lr_intra": 0.01},
     },
 }
 
