@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -97,6 +98,33 @@ def env_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
 def model_from_args(args: argparse.Namespace) -> tuple[TabularModel, dict[str, Any]]:
     kwargs = env_kwargs_from_args(args)
     return make_model(args.env, **kwargs), kwargs
+
+
+_MODELS: dict[tuple[str, str], TabularModel] = {}
+
+
+def _model_key(env: str, env_kwargs: dict[str, Any]) -> tuple[str, str]:
+    return env, json.dumps(env_kwargs, sort_keys=True)
+
+
+def model_for(env: str, env_kwargs: dict[str, Any]) -> TabularModel:
+    """The environment's tabular model, built once per process (every tabular algorithm's jobs share it)."""
+    key = _model_key(env, env_kwargs)
+    if key not in _MODELS:
+        _MODELS[key] = make_model(env, **env_kwargs)
+    return _MODELS[key]
+
+
+def remember_model(env: str, env_kwargs: dict[str, Any], model: TabularModel) -> None:
+    """Make ``model`` the one :func:`model_for` gives for ``(env, env_kwargs)`` (a caller that built it already)."""
+    _MODELS[_model_key(env, env_kwargs)] = model
+
+
+def check_tabular(config: Any, env: str, env_kwargs: dict, options: dict) -> None:
+    """The sweep-time check of a tabular algorithm's experiment: test episodes, and an env and map that load."""
+    if options["test_episodes"] < 1:
+        raise ValueError(f"test_episodes must be >= 1, got {options['test_episodes']}")
+    model_for(env or ENV_ID, env_kwargs)  # an unknown env or a bad map fails here
 
 
 def psi_label(psi: float) -> str:

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shutil
 import sys
 from pathlib import Path
@@ -31,16 +30,19 @@ import numpy as np
 
 from safevar.analysis.metrics import last_window, window_mean
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
-from safevar.envs.model import TabularModel, make_model
+from safevar.envs.model import TabularModel
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.frontier_report import add_frontier
 from safevar.experiments.rundir import (
     add_env_arguments,
+    check_tabular,
     config_record,
     exact_summary,
     learning_summary,
+    model_for,
     model_from_args,
     read_tabular_run,
+    remember_model,
     staged_run,
 )
 from safevar.io import save_figure, write_json, write_npz
@@ -135,7 +137,7 @@ def run_sweep(
     from safevar.experiments import sweep
 
     env_kwargs = env_kwargs or {}
-    _MODELS[_model_key(env, env_kwargs)] = model
+    remember_model(env, env_kwargs, model)
     experiment = sweep.Experiment(
         "safe-oc", "safe-oc", env, env_kwargs, {"test_episodes": test_episodes},
         [(config_to_dict(c), {"psi": config_to_dict(c)["psi"]}) for c in configs],
@@ -147,19 +149,6 @@ def run_sweep(
 
 
 # ------------------------------------------------------------------------------- the algorithm, for the sweeps
-_MODELS: dict[tuple[str, str], TabularModel] = {}
-
-
-def _model_key(env: str, env_kwargs: dict[str, Any]) -> tuple[str, str]:
-    return env, json.dumps(env_kwargs, sort_keys=True)
-
-
-def model_for(env: str, env_kwargs: dict[str, Any]) -> TabularModel:
-    """The environment's tabular model, built once per process."""
-    key = _model_key(env, env_kwargs)
-    if key not in _MODELS:
-        _MODELS[key] = make_model(env, **env_kwargs)
-    return _MODELS[key]
 
 
 def run_job(job: JobSpec, config: safe_oc.Config, workdir: Path, progress: Any) -> tuple[dict, dict]:
@@ -265,12 +254,6 @@ def read_run(out: Path) -> tuple[str, list[Point]] | None:
     return record["env"], points
 
 
-def check(config: safe_oc.Config, env: str, env_kwargs: dict, options: dict) -> None:
-    if options["test_episodes"] < 1:
-        raise ValueError(f"test_episodes must be >= 1, got {options['test_episodes']}")
-    model_for(env or safe_oc.DEFAULT_ENV, env_kwargs)  # an unknown env or a bad map fails here
-
-
 ALGORITHM = Algorithm(
     name="safe-oc",
     config_class=lambda: safe_oc.Config,
@@ -278,7 +261,7 @@ ALGORITHM = Algorithm(
     write_outputs=write_outputs,
     report=report_data,
     options={"test_episodes": TEST_EPISODES},
-    check=check,
+    check=check_tabular,
     default_env=safe_oc.DEFAULT_ENV,
     read_run=read_run,
 )
