@@ -26,7 +26,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (("train", "safe-ppo"), "safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
     (("evaluate",), "safevar.experiments.evaluate_run", "evaluate a saved Safe PPO run: mean, std, CVaR"),
-    (("reproduce",), "safevar.experiments.reproduce", "reproduce the paper's figures (fig1, oc, fig3, or all)"),
+    (
+        ("reproduce",),
+        "safevar.experiments.reproduce",
+        "reproduce the paper's figures (fig1, oc, fig3, or all)",
+    ),
     (("sweep",), "safevar.experiments.sweep", "run a sweep file: a grid of configs, local pool or Ray"),
     (("status",), "safevar.experiments.status", "list each job of a sweep: done, running, failed or pending"),
     (("report",), "safevar.experiments.report", "report.md and figures with bootstrap intervals and tests"),
