@@ -10,7 +10,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -210,3 +210,33 @@ def read_tabular_run(
     if arrays.get("discounted_returns", np.empty(0)).shape[:1] != (len(configs),):
         raise ValueError(f"{out / 'returns.npz'} does not hold the {len(configs)} points of {path}")
     return record, configs, values, arrays
+
+
+def read_tabular_points(
+    out: Path,
+    algorithm: str,
+    config_cls: type,
+    sample: Callable[[TabularModel, dict[str, np.ndarray], int, Any, int], Any],
+) -> tuple[str, list] | None:
+    """The points of a tabular run directory, for ``safevar report``; None when ``out`` is not one of
+    ``algorithm``'s. The directory keeps each trial's curves and final policy, not its test rollouts:
+    ``sample(model, arrays, index, config, test_episodes)`` draws them again from point ``index``'s saved final
+    policies with the run's seed, which gives the run's own rollouts. They are checked against the test visits the
+    run saved; where they differ the point has no rollouts, and the report no within-policy figures."""
+    from safevar.config import config_from_dict
+    from safevar.experiments.algorithms import Point
+
+    found = read_tabular_run(out, algorithm)
+    if found is None:
+        return None
+    record, configs, values, arrays = found
+    model = model_for(record["env"], record["env_kwargs"])
+    points = []
+    for index, (config_dict, point_values) in enumerate(zip(configs, values, strict=True)):
+        config = config_from_dict(config_cls, config_dict)
+        rollouts = sample(model, arrays, index, config, record["test_episodes"])
+        job = {"result.discounted_returns": arrays["discounted_returns"][index]}
+        if np.array_equal(rollouts.visits, arrays["test_visits"][index]):
+            job["rollouts.discounted_returns"] = rollouts.discounted_returns
+        points.append(Point(index, config, point_values, [job]))
+    return record["env"], points

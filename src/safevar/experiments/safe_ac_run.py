@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from safevar.analysis.metrics import last_window, window_mean
-from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.frontier_report import add_frontier
@@ -37,7 +37,7 @@ from safevar.experiments.rundir import (
     model_from_args,
     psi_label,
     psi_slug,
-    read_tabular_run,
+    read_tabular_points,
     remember_model,
     staged_run,
 )
@@ -204,24 +204,15 @@ def report_data(point: Point) -> ReportData:
 
 def read_run(out: Path) -> tuple[str, list[Point]] | None:
     """The points of a ``train safe-ac`` or ``reproduce fig1`` directory, for ``safevar report``; None when ``out``
-    is not one. The directory keeps each trial's curves and final policy, not its test rollouts: they are drawn
-    again from the final policies with the run's seed, which gives the run's own rollouts (checked against the
-    test visits it saved; where they differ the report has no within-policy figures)."""
-    found = read_tabular_run(out, "safe-ac")
-    if found is None:
-        return None
-    record, configs, values, arrays = found
-    model = model_for(record["env"], record["env_kwargs"])
-    points = []
-    for index, (config_dict, point_values) in enumerate(zip(configs, values, strict=True)):
-        config = config_from_dict(safe_ac.Config, config_dict)
-        rollouts = sample_rollouts(model, arrays["policy"][index], record["test_episodes"], seed=config.seed,
-                                   gamma=config.gamma, max_steps=config.max_steps)  # fmt: skip
-        job = {"result.discounted_returns": arrays["discounted_returns"][index]}
-        if np.array_equal(rollouts.visits, arrays["test_visits"][index]):
-            job["rollouts.discounted_returns"] = rollouts.discounted_returns
-        points.append(Point(index, config, point_values, [job]))
-    return record["env"], points
+    is not one (:func:`safevar.experiments.rundir.read_tabular_points`)."""
+
+    def sample(
+        model: TabularModel, arrays: dict, index: int, config: safe_ac.Config, episodes: int
+    ) -> Rollouts:
+        return sample_rollouts(model, arrays["policy"][index], episodes, seed=config.seed, gamma=config.gamma,
+                               max_steps=config.max_steps)  # fmt: skip
+
+    return read_tabular_points(out, "safe-ac", safe_ac.Config, sample)
 
 
 ALGORITHM = Algorithm(

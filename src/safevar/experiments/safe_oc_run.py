@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from safevar.analysis.metrics import last_window, window_mean
-from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.frontier_report import add_frontier
@@ -41,7 +41,7 @@ from safevar.experiments.rundir import (
     learning_summary,
     model_for,
     model_from_args,
-    read_tabular_run,
+    read_tabular_points,
     remember_model,
     staged_run,
 )
@@ -233,25 +233,17 @@ def report_data(point: Point) -> ReportData:
 
 def read_run(out: Path) -> tuple[str, list[Point]] | None:
     """The points of a ``train safe-oc`` or ``reproduce oc`` directory, for ``safevar report``; None when ``out``
-    is not one. The test rollouts are drawn again from the saved final options with the run's seed (see
-    :func:`safevar.experiments.safe_ac_run.read_run`)."""
-    found = read_tabular_run(out, "safe-oc")
-    if found is None:
-        return None
-    record, configs, values, arrays = found
-    model = model_for(record["env"], record["env_kwargs"])
-    points = []
-    for index, (config_dict, point_values) in enumerate(zip(configs, values, strict=True)):
-        config = config_from_dict(safe_oc.Config, config_dict)
-        rollouts = sample_option_rollouts(
+    is not one (:func:`safevar.experiments.rundir.read_tabular_points`)."""
+
+    def sample(
+        model: TabularModel, arrays: dict, index: int, config: safe_oc.Config, episodes: int
+    ) -> Rollouts:
+        return sample_option_rollouts(
             model, arrays["intra_policy"][index], arrays["termination"][index], arrays["option_policy"][index],
-            record["test_episodes"], seed=config.seed, gamma=config.gamma, max_steps=config.max_steps,
+            episodes, seed=config.seed, gamma=config.gamma, max_steps=config.max_steps,
         )  # fmt: skip
-        job = {"result.discounted_returns": arrays["discounted_returns"][index]}
-        if np.array_equal(rollouts.visits, arrays["test_visits"][index]):
-            job["rollouts.discounted_returns"] = rollouts.discounted_returns
-        points.append(Point(index, config, point_values, [job]))
-    return record["env"], points
+
+    return read_tabular_points(out, "safe-oc", safe_oc.Config, sample)
 
 
 ALGORITHM = Algorithm(
