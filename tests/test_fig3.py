@@ -97,3 +97,46 @@ def test_bad_fig3_arguments_are_one_line_errors(tmp_path, capsys):
     assert "--redraw" in capsys.readouterr().err
     assert main(["reproduce", "fig1", "--scale", "quick", "--out", str(tmp_path / "o")]) == 2
     assert "apply to 'reproduce fig3' only" in capsys.readouterr().err
+
+
+def test_finished_exports_only_the_batches_that_are_done(tmp_path, capsys, monkeypatch):
+    """--finished evaluates and draws the finished jobs of a running reproduction and leaves the others alone."""
+    from safevar.experiments import sweep
+
+    out = tmp_path / "fig3"
+    jobs = []
+    for psi in (0.0, 0.15, 0.1):
+        state = f"jobs/halfcheetah/psi{psi:g}/trial-0"
+        jobs.append({"experiment": "halfcheetah", "trials": [0, 1], "config": {"psi": psi},
+                     "workdir": f"jobs/halfcheetah/psi{psi:g}", "state": state})  # fmt: skip
+        for k in (0, 1):
+            trial = out / f"jobs/halfcheetah/psi{psi:g}/trial-{k}"
+            write_trial(
+                trial,
+                np.arange(1, 4) * 1000,
+                np.linspace(0, 1000 + 90 * k, 3),
+                np.full(100, 1000.0 + k),
+                None,
+            )
+        if psi != 0.1:  # psi 0.1 is still training
+            (out / state / "done.json").write_text("{}")
+    (out / sweep.PLAN_FILE).write_text(json.dumps({"sweep": "reproduce-fig3-full", "jobs": jobs}))
+
+    evaluated = []
+
+    def fake_evaluation(folder, episodes):
+        evaluated.append(folder)
+        returns = np.linspace(900.0, 1100.0, episodes)
+        return {"env_id": "HalfCheetah-v5", "episodes": episodes, "mean": float(returns.mean()),
+                "returns": returns.tolist()}  # fmt: skip
+
+    monkeypatch.setattr(fig3, "evaluate_trial", fake_evaluation)
+    assert main(["reproduce", "fig3", "--finished", "--out", str(out), "--quiet"]) == 0
+    assert sorted(f.parent.name for f in evaluated) == ["psi0", "psi0", "psi0.15", "psi0.15"]
+    assert sorted(p.name for p in (out / "results" / "halfcheetah").iterdir()) == ["psi-0", "psi-0.15"]
+    summary = json.loads((out / "fig3_summary.json").read_text())
+    assert summary["partial"] is True and summary["finished_psi"] == {"halfcheetah": [0.0, 0.15]}
+    assert (out / "halfcheetah" / "fig3.png").is_file()
+    capsys.readouterr()
+    assert main(["reproduce", "fig3", "--finished", "--out", str(tmp_path / "none")]) == 2
+    assert "no fig3 reproduction" in capsys.readouterr().err

@@ -13,7 +13,8 @@ per environment:
 3. :func:`analyse` reads that tree only, and writes ``DIR/<env>/summary.json``, ``fig3.png`` (the learning curves,
    mean +- 1 std across trials per psi, with the inset bar chart of the across-trial std averaged over training),
    ``score.png`` and ``score_std.png``. ``safevar reproduce fig3 --redraw RESULTS`` redraws from such a tree without
-   training.
+   training, and ``safevar reproduce fig3 --finished --out DIR`` does steps 1-3 for the batches that have finished
+   while the others still train.
 
 ``summary.json`` per psi: the final score (mean return of the last 100 training episodes) mean and across-trial
 std (sample std, ddof 1) with a bootstrap 95% interval, the within-policy std and CVaR(10%) of the evaluation
@@ -56,6 +57,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help="fig3: redraw the figures and summary from a results tree (e.g. benchmarks/results/fig3); no training",
     )
+    parser.add_argument(
+        "--finished",
+        action="store_true",
+        help="fig3: evaluate, export and draw the batches of DIR that have finished so far, while the rest trains "
+        "(or after an interruption); no training",
+    )
 
 
 # ----------------------------------------------------------------------------------------------- reproduce
@@ -80,25 +87,64 @@ def reproduce(
     return summaries
 
 
-def _trial_dirs(out: Path, experiment: Any) -> list[tuple[float, int, Path]]:
-    """(psi, trial, folder) of every trial of an experiment of a finished sweep, from its plan."""
+def export_finished(out: Path, *, progress: bool = True) -> dict[str, Any]:
+    """Evaluate, export and analyse the batches of the reproduction in ``out`` that have finished, training none.
+
+    For committing results while a full run is still training: the evaluations are the ones :func:`reproduce`
+    would make (same episodes and seed; it reuses them), and ``fig3_summary.json`` says which psi are in it.
+    """
+    from safevar.experiments import sweep
+
+    plan = out / sweep.PLAN_FILE
+    if not plan.is_file():
+        raise FileNotFoundError(f"--finished: {out} holds no fig3 reproduction (no {sweep.PLAN_FILE})")
+    name = str(read_json(plan)["sweep"])
+    scale = name.removeprefix("reproduce-fig3-")
+    if scale not in SCALES:
+        raise ValueError(f"--finished: {out} holds the sweep {name!r}, not a fig3 reproduction")
+    spec = sweep.parse(sweep.shipped_sweep(name + ".toml"), name + ".toml")
+    summaries, finished = {}, {}
+    for experiment in spec.experiments:
+        trials = _trial_dirs(out, experiment, finished_only=True)
+        if not trials:
+            continue
+        export(out, experiment, EVAL_EPISODES[scale], progress=progress, finished_only=True)
+        summaries[experiment.name] = analyse(out / RESULTS_DIR / experiment.name, out / experiment.name)
+        finished[experiment.name] = sorted({psi for psi, _, _ in trials})
+    if not summaries:
+        raise FileNotFoundError(f"--finished: no batch of {out} has finished yet")
+    write_json(
+        out / "fig3_summary.json",
+        {"scale": scale, "partial": True, "finished_psi": finished, "environments": summaries},
+    )
+    return summaries
+
+
+def _trial_dirs(out: Path, experiment: Any, finished_only: bool = False) -> list[tuple[float, int, Path]]:
+    """(psi, trial, folder) of every trial of an experiment of a sweep, from its plan; with ``finished_only``,
+    only the trials of the jobs that have finished."""
+    from safevar.experiments.jobs import DONE
     from safevar.experiments.sweep import PLAN_FILE
 
     rows = []
     for job in read_json(out / PLAN_FILE)["jobs"]:
         if job["experiment"] != experiment.name:
             continue
+        if finished_only and not (out / job["state"] / DONE).is_file():
+            continue
         for k in job["trials"]:
             rows.append((float(job["config"]["psi"]), int(k), out / job["workdir"] / f"trial-{k}"))
     return sorted(rows)
 
 
-def export(out: Path, experiment: Any, episodes: int, progress: bool = True) -> Path:
+def export(
+    out: Path, experiment: Any, episodes: int, progress: bool = True, finished_only: bool = False
+) -> Path:
     """Evaluate each trial's final policy (once; the result is kept beside its checkpoint) and copy the small
     per-trial files to ``out/results/<experiment>/psi-<psi>/trial-<k>/``."""
     from tqdm import tqdm
 
-    trials = _trial_dirs(out, experiment)
+    trials = _trial_dirs(out, experiment, finished_only)
     root = out / RESULTS_DIR / experiment.name
     for psi, k, folder in tqdm(
         trials, desc=f"evaluate {experiment.name}", disable=not progress, unit="trial"
@@ -249,7 +295,7 @@ def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -
     bars = inset.bar(range(len(values)), values, color=colours)
     inset.bar_label(bars, fmt="%.0f", fontsize=7)
     finite = [v for v in values if np.isfinite(v)]
-    if finite:
+    if finite and max(finite) > 0:
         inset.set_ylim(0, 1.35 * max(finite))
     inset.set_xticks(range(len(values)), [f"{row['psi']:g}" for row in per_psi], fontsize=7)
     inset.set_title("averaged across-trial std", fontsize=8)

@@ -66,7 +66,9 @@ def _ours(out: Path) -> bool:
 def run(args: argparse.Namespace) -> int:
     if args.target == "fig3":
         return _fig3(args, Path(args.out or "results/fig3"))
-    given = [f"--{name}" for name in ("scale", "resume", "workers", "redraw") if getattr(args, name)]
+    given = [
+        f"--{name}" for name in ("scale", "resume", "workers", "redraw", "finished") if getattr(args, name)
+    ]
     if given:
         raise ValueError(f"{', '.join(given)} apply to 'reproduce fig3' only")
     out = Path(args.out or "results/reproduce")
@@ -89,6 +91,8 @@ def _fig3(args: argparse.Namespace, out: Path) -> int:
                 f"--redraw {args.redraw}: no environment folders (psi-*/trial-*/ trees) in it"
             )
         summaries = {root.name: fig3.analyse(root, out / root.name) for root in roots}
+    elif args.finished:
+        summaries = fig3.export_finished(out, progress=not args.quiet)
     else:
         summaries = fig3.reproduce(
             out, args.scale or "full", resume=args.resume, workers=args.workers, progress=not args.quiet
