@@ -30,7 +30,7 @@ def raw(steps: int) -> float:
     env = FrozenPointMassEnv()
     env.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, 2)).astype(np.float32)
-    limit = 200
+    limit = 100
     t, start = 0, time.perf_counter()
     for a in actions:
         _, _, terminated, _, _ = env.step(a)

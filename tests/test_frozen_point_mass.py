@@ -13,7 +13,7 @@ from safevar.envs.frozen_point_mass import visit_counts
 
 def test_passes_the_gymnasium_checker():
     env = gym.make(POINT_MASS_ENV_ID, render_mode="rgb_array")
-    assert env.spec.max_episode_steps == 200
+    assert env.spec.max_episode_steps == 100
     check_env(env.unwrapped, skip_render_check=False)
     check_env(gym.make(POINT_MASS_ENV_ID, layout="bridge", dt=0.25).unwrapped)
 
@@ -142,7 +142,7 @@ def test_bad_actions_name_the_problem():
 
 
 def test_render_draws_map_frozen_goal_agent_and_trajectory():
-    env = FrozenPointMassEnv(render_mode="rgb_array", slip_std=0.0)
+    env = FrozenPointMassEnv(render_mode="rgb_array", slip_std=0.0, dt=0.5)
     env.reset(seed=0)
     env.state = np.array([2.5, 9.5, 0.0, 0.0])
     env.trajectory = [(2.5, 9.5)]

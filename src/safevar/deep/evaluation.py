@@ -21,11 +21,14 @@ def fresh_episode_returns(
     act: Callable[[np.ndarray, np.random.Generator], np.ndarray],
     quota: np.ndarray,
     seed: int,
+    observe: Callable[[np.ndarray, np.ndarray], None] | None = None,
 ) -> np.ndarray:
     """Raw (undiscounted) returns of ``quota[i]`` episodes in env i, acting with ``act(raw_obs, rng)``.
 
     Each env counts only its own quota, so short episodes are not over-represented; actions are clipped to the
-    action space. Envs are reset with ``seed`` and the noise generator is ``default_rng(seed)``.
+    action space. Envs are reset with ``seed`` and the noise generator is ``default_rng(seed)``. ``observe``, if
+    given, gets every step's raw observations (those the step starts from) and a mask of the envs whose episode
+    counts.
     """
     rng = np.random.default_rng(seed)
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -34,6 +37,8 @@ def fresh_episode_returns(
     running = np.zeros(len(quota))
     obs, _ = envs.reset(seed=seed)
     while (counts < quota).any():
+        if observe is not None:
+            observe(obs, counts < quota)
         obs, reward, terminated, truncated, _ = envs.step(np.clip(act(obs, rng), low, high))
         running += reward
         for i in np.flatnonzero(terminated | truncated):

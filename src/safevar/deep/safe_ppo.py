@@ -48,6 +48,25 @@ Where normalisation happens, and the scale of psi
    (``norm_adv``), *after* the penalty is applied, so psi sets the trade-off, not the step size.
 Episodic returns in metrics, summaries and evaluations are always raw (unscaled, undiscounted) returns.
 
+The MVPI objective, and injected action noise
+---------------------------------------------
+``objective="mvpi"`` (with ``mv_lambda``) is MVPI / TRVO (Zhang, Liu and Whiteson 2021) on the same PPO core:
+every step's reward is replaced by the augmented reward ``r - mv_lambda r^2 + 2 mv_lambda r y``
+(:func:`safevar.maths.mvpi_reward`), ``y`` the mean reward of the trial's own rollout (``num_envs x num_steps``
+rewards; each trial of a batch has its own ``y``, so trials stay independent), and PPO runs unchanged on it.
+It is computed **after ``reward_scale`` and before the return normalisation** (step 2 above): ``r^2`` and ``y``
+need a fixed reward scale, so ``mv_lambda`` means the same trade-off all run long (on normalised rewards it would
+drift with the running std, and clipping would cut the very tail it penalises); the normaliser then divides the
+augmented reward by a positive running scale, which keeps the critics' targets well-conditioned for any
+``mv_lambda``. So ``mv_lambda`` is in units of 1 / (scaled reward); with ``reward_scale=0.01`` a raw-reward
+lambda ``L`` is ``mv_lambda = 100 L``. The rewards are therefore normalised after the rollout, step by step in the
+same order as during it (the default objective gives the same numbers, bit for bit, as normalising during it).
+MVPI's risk term replaces the variance critic's: ``objective="mvpi"`` with ``psi > 0`` is refused (the variance
+critic would measure the variance of the augmented return, a different quantity); the variance critic is still
+trained (``variance_critic``), so its diagnostics stay comparable, and does not touch the policy.
+``action_noise > 0`` adds ``N(0, action_noise^2)`` to every action inside each env, drawn from that env's own seeded
+generator (:mod:`.wrappers`; MVPI's MuJoCo protocol uses 0.1); evaluations run in the same noisy env.
+
 Trials, reproducibility and resume
 ----------------------------------
 Each trial has its own networks, Adam moments and step counter, gradient-norm clipping, advantage normalisation,
@@ -96,11 +115,13 @@ from safevar.deep.envs import make_vector_env as _make_vector_env
 from safevar.deep.evaluation import episode_quotas, fresh_episode_returns
 from safevar.deep.networks import BatchedAdam, ParameterBuffer, clip_grad_norm_per_trial, mlp, pad_rows
 from safevar.deep.normalise import RunningMeanStd, normalise_obs
-from safevar.maths import gae, gamma_bar, td_error, variance_gae
+from safevar.deep.wrappers import with_action_noise
+from safevar.maths import gae, gamma_bar, mvpi_reward, td_error, variance_gae
 
 __all__ = [
     "CHECKPOINT_NAME",
     "METRICS",
+    "OBJECTIVES",
     "PRESETS",
     "SCORE_WINDOW",
     "Agent",
@@ -122,6 +143,7 @@ __all__ = [
     "train_batch",
 ]
 
+OBJECTIVES = ("variance-critic", "mvpi")
 CHECKPOINT_FORMAT = "safevar.safe_ppo"
 CHECKPOINT_VERSION = 2  # version 1 (single-trial nn.Module layout, same tensor names) can still be evaluated
 SCORE_WINDOW = 100  # the score is the mean return of the last 100 training episodes
@@ -171,6 +193,17 @@ class Config:
     torch_threads: int = arg(1, "torch.set_num_threads for this training process")
     checkpoint_every: int = arg(10, "write the checkpoint every this many iterations (and at the end)")
     tensorboard: bool = arg(True, "write TensorBoard event files in the run directory")
+    objective: str = arg(
+        "variance-critic",
+        "the risk term: 'variance-critic' (advantage A_V - psi * A_sigma) or 'mvpi' (MVPI/TRVO: PPO on the "
+        "reward r - mv_lambda r^2 + 2 mv_lambda r y, y the rollout's mean reward; needs psi = 0)",
+    )
+    mv_lambda: float = arg(
+        0.0, "MVPI's risk weight lambda (objective mvpi), in units of the reward after reward_scale"
+    )
+    action_noise: float = arg(
+        0.0, "std of Gaussian noise added to every action inside the environment (MVPI's protocol: 0.1)"
+    )
 
     def __post_init__(self) -> None:
         check(bool(self.env), "env must not be empty")
@@ -209,6 +242,26 @@ class Config:
         check(self.clip_obs > 0 and self.clip_reward > 0, "clip_obs and clip_reward must be > 0")
         check(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
         check(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        check(
+            self.objective in OBJECTIVES,
+            f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}",
+        )
+        check(
+            self.mv_lambda >= 0 and math.isfinite(self.mv_lambda),
+            f"mv_lambda must be a finite number >= 0, got {self.mv_lambda}",
+        )
+        check(
+            self.objective == "mvpi" or self.mv_lambda == 0,
+            "mv_lambda is the risk weight of objective mvpi; pass --objective mvpi or leave mv_lambda at 0",
+        )
+        check(
+            self.objective != "mvpi" or self.psi == 0,
+            f"objective mvpi takes psi = 0 (its risk weight is mv_lambda), got psi = {self.psi}",
+        )
+        check(
+            self.action_noise >= 0 and math.isfinite(self.action_noise),
+            f"action_noise must be a finite number >= 0, got {self.action_noise}",
+        )
 
     @property
     def batch_size(self) -> int:
@@ -292,7 +345,7 @@ class Result:
 def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
     """The config's vector env (``num_envs`` copies, by default ``config.num_envs``)."""
     return _make_vector_env(
-        config.env,
+        with_action_noise(config.env, config.action_noise),
         config.num_envs if num_envs is None else num_envs,
         max_episode_steps=config.max_episode_steps,
         async_envs=config.async_envs,
@@ -694,6 +747,7 @@ def _rollout(part: _Group) -> dict[str, Any]:
         "final_obs": np.zeros((k_trials, steps, n_envs, obs_dim), np.float32),
         "finished": [[] for _ in range(k_trials)],
     }
+    dones = np.zeros((k_trials, steps, n_envs), bool)
     std = state.action_std()
     obs = part.obs
     for t in range(steps):
@@ -716,14 +770,9 @@ def _rollout(part: _Group) -> dict[str, Any]:
         done = terminated | truncated
         if config.reward_scale != 1.0:
             reward = reward * config.reward_scale
-        if state.return_rms is not None:
-            state.discounted_return = state.discounted_return * config.gamma + reward
-            state.return_rms.update(state.discounted_return)
-            scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
-            reward = np.clip(reward / scale, -config.clip_reward, config.clip_reward)
-            state.discounted_return[done] = 0.0
-        out["rewards"][:, t] = reward
+        out["rewards"][:, t] = reward  # normalised after the rollout (below), once MVPI's y is known
         out["terminated"][:, t] = terminated
+        dones[:, t] = done
         if state.obs_rms is not None:
             state.obs_rms.update(raw_next)
         if truncated.any():
@@ -743,7 +792,22 @@ def _rollout(part: _Group) -> dict[str, Any]:
         state.obs_raw = raw_next
         obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)
     part.obs = obs
+    if config.objective == "mvpi":
+        y = out["rewards"].mean(axis=(1, 2), keepdims=True)  # [K, 1, 1]: each trial's own rollout mean
+        out["rewards"] = mvpi_reward(out["rewards"], y, config.mv_lambda)
+    if state.return_rms is not None:
+        for t in range(steps):  # the same per-step recursion as inside the loop, in the same order
+            out["rewards"][:, t] = _normalise_reward(state, config, out["rewards"][:, t], dones[:, t])
     return out
+
+
+def _normalise_reward(state: _Trials, config: Config, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+    """One step's rewards ``[K, E]`` divided by the running std of each trial's discounted return, clipped."""
+    state.discounted_return = state.discounted_return * config.gamma + reward
+    state.return_rms.update(state.discounted_return)
+    scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
+    state.discounted_return[done] = 0.0
+    return np.clip(reward / scale, -config.clip_reward, config.clip_reward)
 
 
 def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
@@ -1006,11 +1070,13 @@ def evaluate(
     seed: int = 10_000,
     deterministic: bool = False,
     num_envs: int = 10,
+    observe: Callable[[np.ndarray, np.ndarray], None] | None = None,
 ) -> np.ndarray:
     """Raw returns of ``episodes`` fresh episodes of the checkpoint's policy, with frozen obs statistics.
 
     The episodes are split evenly over ``num_envs`` envs and each env counts only its own quota, so short
-    episodes are not over-represented. ``deterministic`` acts with the policy mean instead of sampling.
+    episodes are not over-represented. ``deterministic`` acts with the policy mean instead of sampling;
+    ``observe(raw_obs, counted)`` sees every step's observations (:func:`~.evaluation.fresh_episode_returns`).
     """
     quota = episode_quotas(episodes, num_envs)
     config, agent, rms = policy_from_checkpoint(ckpt)
@@ -1024,6 +1090,6 @@ def evaluate(
 
     envs = make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=len(quota))
     try:
-        return fresh_episode_returns(envs, act, quota, seed)
+        return fresh_episode_returns(envs, act, quota, seed, observe)
     finally:
         envs.close()

@@ -19,7 +19,7 @@ def register_envs() -> None:
         gym.register(
             id=POINT_MASS_ENV_ID,
             entry_point="safevar.envs.frozen_point_mass:FrozenPointMassEnv",
-            max_episode_steps=200,
+            max_episode_steps=100,
         )
 
 

@@ -65,16 +65,20 @@ class FrozenPointMassEnv(gym.Env):
     the goal cell (it replaces the noise).
 
     ## Episode End
-    Termination: entering the goal cell. Truncation: after ``max_episode_steps`` (200 when made through
-    ``gymnasium.make``, 100 units of tabular time at the default ``dt``), a time limit, not a terminal state.
+    Termination: entering the goal cell. Truncation: after ``max_episode_steps`` (100 when made through
+    ``gymnasium.make``), a time limit, not a terminal state. The default ``dt = 1`` makes one step one tabular step
+    (full speed: one cell per step, frozen noise exactly ``N(0, frozen_std^2)`` per step); the farthest start is
+    about 25 steps from the goal at full speed, so 100 steps leave room for detours while keeping episodes short
+    enough for PPO to learn the task in some 30k steps (the tabular 500-step limit made early episodes mostly
+    aimless wandering).
 
     ## Information
     ``info["frozen"]``: whether the step started in a frozen cell.
 
     ## Arguments
     ```python
-    gymnasium.make("safevar/FrozenPointMass-v0", layout="four-rooms", dt=0.5, slip_std=0.2, frozen_std=8.0,
-                   goal_reward=50.0, render_mode=None, max_episode_steps=200)
+    gymnasium.make("safevar/FrozenPointMass-v0", layout="four-rooms", dt=1.0, slip_std=0.2, frozen_std=8.0,
+                   goal_reward=50.0, render_mode=None, max_episode_steps=100)
     ```
     ``layout`` is a map name (``"four-rooms"``, ``"bridge"``, ``"ledge"``) or an ASCII map, parsed exactly as by
     ``FourRoomsEnv`` (a malformed map raises ``ValueError`` naming the row and column). ``render_mode="rgb_array"``
@@ -90,7 +94,7 @@ class FrozenPointMassEnv(gym.Env):
     def __init__(
         self,
         layout: str = FOUR_ROOMS_FROZEN,
-        dt: float = 0.5,
+        dt: float = 1.0,
         slip_std: float = 0.2,
         frozen_std: float = 8.0,
         goal_reward: float = 50.0,

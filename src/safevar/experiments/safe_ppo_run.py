@@ -10,6 +10,8 @@ Layout of ``--out DIR``::
     DIR/.jobs/                        each job's state: done.json once finished (see safevar.experiments.jobs)
     DIR/summary.json                  per psi: mean and across-trial std of the final score
     DIR/score.png  DIR/score_std.png  the paper's Fig. 3: score vs steps with +-1 std bands; averaged std per psi
+    DIR/visitation.png                on safevar/FrozenPointMass-v0 only: test-rollout heat maps, one per psi
+                                      (and the frozen share of the test steps in summary.json; see point_mass_visits)
 
 The score is the mean raw return of the last 100 training episodes.
 """
@@ -26,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.experiments import point_mass_visits
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
 from safevar.io import read_json, save_figure, write_json
 
@@ -187,6 +190,10 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
         "score": np.stack([r["score"][:length] for r in runs]),  # [trials, iterations]
         "final_score": np.array([r["final_score"] for r in runs]),  # [trials]
     }
+    geometry = point_mass_visits.point_mass_env(config.env)
+    if geometry is not None:  # FrozenPointMass: test rollouts for the heat maps and the frozen share
+        ckpts = [load_checkpoint(p / CHECKPOINT_NAME) for p in paths]
+        arrays.update(point_mass_visits.job_arrays(ckpts, geometry))
     return arrays, ({"resumed_from_step": resumed} if resumed else {})
 
 
@@ -225,6 +232,7 @@ def write_outputs(
             "averaged_across_trial_std": float(np.mean(band[valid])) if valid.any() else float("nan"),
             "final_scores": finals.tolist(),
         }
+        entry.update(point_mass_visits.summary_fields(point.arrays))
         if not only_psi:
             entry.update({k: v for k, v in point.values.items() if k != "psi"})
         per_psi.append(entry)
@@ -236,7 +244,16 @@ def write_outputs(
     save_figure(score_figure(curves, env), out / "score.png", dpi=100)
     labels = None if only_psi else [_label(p.values) for p in points]
     save_figure(std_figure(per_psi, env, labels), out / "score_std.png", dpi=100)
+    if "test_visits" in points[0].arrays[0]:
+        names = labels or [_objective_label(p.config) for p in points]
+        point_mass_visits.draw(points, names, env, out / "visitation.png")
     return summary
+
+
+def _objective_label(config: Any) -> str:
+    if config.objective == "mvpi":
+        return f"MVPI, mv_lambda = {config.mv_lambda:g}"
+    return f"psi = {config.psi:g}"
 
 
 def _label(values: dict[str, Any]) -> str:

@@ -4,6 +4,7 @@ Conventions (after rlax): a step's inputs carry the suffix of the step they come
 ``discounts`` (``gamma * (1 - terminated)``); ``values`` is one step longer than ``rewards`` for a single trajectory.
 """
 
+from safevar.maths.mean_variance import mvpi_reward
 from safevar.maths.returns import (
     discounted_returns,
     gae,
@@ -19,6 +20,7 @@ __all__ = [
     "gae",
     "gamma_bar",
     "lambda_returns",
+    "mvpi_reward",
     "td_error",
     "variance_gae",
     "variance_td_target",
