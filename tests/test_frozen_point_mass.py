@@ -160,3 +160,29 @@ def test_visit_counts_bins_positions_on_the_map():
     counts = visit_counts(np.array([[1.1, 1.1], [1.2, 1.2], [2.9, 1.0]]), (3, 4), bins_per_cell=2)
     assert counts.shape == (6, 8) and counts.sum() == 3
     assert counts[2, 2] == 2 and counts[2, 5] == 1
+
+
+def test_visitation_heatmap_draws_on_the_given_axes():
+    import matplotlib.pyplot as plt
+
+    from safevar.analysis.point_mass_plots import (
+        MapVisits,
+        colour_limit,
+        visitation_figure,
+        visitation_heatmap,
+    )
+
+    env = FrozenPointMassEnv()
+    positions = np.array([[1.5, 1.5]] * 30 + [[4.5, 3.5]] * 10)  # a free corner and a frozen cell
+    visits = visit_counts(positions, env.grid_shape)
+    cells = np.floor(positions).astype(int)
+    frozen_share = env.frozen_cells[cells[:, 1], cells[:, 0]].mean()
+    data = MapVisits(visits, env.walls, env.frozen_cells, env.goal_cell, "psi = 0", frozen_share, 2)
+    assert data.bins_per_cell == 4 and frozen_share == 0.25
+    _, ax = plt.subplots()
+    assert visitation_heatmap(data, ax=ax) is ax
+    assert ax.get_title() == "psi = 0: 25.0% of steps frozen"
+    assert colour_limit([data]) == pytest.approx(0.25 + 0.99 * 0.5)  # 99th percentile of the bins 0.25, 0.75
+    figure = visitation_figure([data, data], "two panels")
+    assert len(figure.axes) == 4  # two maps and their colour bars
+    plt.close("all")

@@ -35,8 +35,10 @@ class MapVisits:
 
 
 def visitation_heatmap(data: MapVisits, ax=None, vmax: float | None = None):
-    """Share of test steps per bin on the map (square-root colour scale, so rare visits show), walls dark grey,
-    frozen cells outlined in red, the goal marked G; the title gives the frozen share of the steps."""
+    """Share of test steps per bin on the map, walls dark grey, frozen cells outlined in red, the goal marked G; the
+    title gives the frozen share of the steps. The colour scale is a square root up to ``vmax`` (default: the 99th
+    percentile of the visited bins, since a policy that pushes against a wall piles its steps into a few bins),
+    so that the routes show; brighter bins are drawn at the top colour."""
     if ax is None:
         _, ax = plt.subplots(figsize=(5.2, 4.6))
     rows, cols = data.walls.shape
@@ -45,7 +47,7 @@ def visitation_heatmap(data: MapVisits, ax=None, vmax: float | None = None):
     wall_bins = np.repeat(np.repeat(data.walls, b, axis=0), b, axis=1)
     shown = np.ma.masked_where(wall_bins, share)
     cmap = plt.get_cmap("Blues").with_extremes(bad="0.25")
-    top = vmax if vmax is not None else max(float(share.max()), 1e-12)
+    top = vmax if vmax is not None else colour_limit([data])
     image = ax.imshow(
         shown,
         cmap=cmap,
@@ -53,7 +55,8 @@ def visitation_heatmap(data: MapVisits, ax=None, vmax: float | None = None):
         extent=(0, cols, rows, 0),
         interpolation="nearest",
     )
-    plt.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="share of test steps")
+    extend = "max" if share.max() > top else "neither"
+    plt.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="share of test steps", extend=extend)
     for i, j in np.argwhere(data.frozen):
         ax.add_patch(Rectangle((j, i), 1, 1, fill=False, edgecolor="red", lw=1.2))
     gi, gj = data.goal
@@ -68,12 +71,20 @@ def visitation_heatmap(data: MapVisits, ax=None, vmax: float | None = None):
     return ax
 
 
+def colour_limit(panels: Sequence[MapVisits], percentile: float = 99.0) -> float:
+    """The ``percentile`` of the visited bins' shares over all panels (the top of the shared colour scale)."""
+    shares = [p.visits[p.visits > 0] / p.visits.sum() for p in panels if p.visits.sum() > 0]
+    if not shares:
+        return 1.0
+    return float(max(np.percentile(np.concatenate(shares), percentile), 1e-12))
+
+
 def visitation_figure(panels: Sequence[MapVisits], title: str):
     """One heat map per panel side by side, on a shared colour scale."""
     fig, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 4.4), squeeze=False)
-    vmax = max(float(p.visits.max()) / max(int(p.visits.sum()), 1) for p in panels)
+    vmax = colour_limit(panels)
     for panel, ax in zip(panels, axes[0], strict=True):
-        visitation_heatmap(panel, ax=ax, vmax=max(vmax, 1e-12))
+        visitation_heatmap(panel, ax=ax, vmax=vmax)
     fig.suptitle(title)
     fig.tight_layout()
     return fig

@@ -796,7 +796,7 @@ def _rollout(part: _Group) -> dict[str, Any]:
         y = out["rewards"].mean(axis=(1, 2), keepdims=True)  # [K, 1, 1]: each trial's own rollout mean
         out["rewards"] = mvpi_reward(out["rewards"], y, config.mv_lambda)
     if state.return_rms is not None:
-        for t in range(steps):  # the same per-step recursion as inside the loop, in the same order
+        for t in range(steps):  # step by step, in the order the rewards came (as it ran inside the loop)
             out["rewards"][:, t] = _normalise_reward(state, config, out["rewards"][:, t], dones[:, t])
     return out
 
