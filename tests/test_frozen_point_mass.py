@@ -185,4 +185,5 @@ def test_visitation_heatmap_draws_on_the_given_axes():
     assert colour_limit([data]) == pytest.approx(0.25 + 0.99 * 0.5)  # 99th percentile of the bins 0.25, 0.75
     figure = visitation_figure([data, data], "two panels")
     assert len(figure.axes) == 4  # two maps and their colour bars
+    assert len(visitation_figure([data] * 4, "four panels").axes) == 6 + 4  # 2 rows of 3, 4 colour bars
     plt.close("all")

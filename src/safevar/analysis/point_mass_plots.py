@@ -80,11 +80,15 @@ def colour_limit(panels: Sequence[MapVisits], percentile: float = 99.0) -> float
 
 
 def visitation_figure(panels: Sequence[MapVisits], title: str):
-    """One heat map per panel side by side, on a shared colour scale."""
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.8 * len(panels), 4.4), squeeze=False)
+    """One heat map per panel (up to three a row), on a shared colour scale."""
+    cols = min(3, len(panels))
+    rows = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.8 * cols, 4.4 * rows), squeeze=False)
     vmax = colour_limit(panels)
-    for panel, ax in zip(panels, axes[0], strict=True):
+    for panel, ax in zip(panels, axes.ravel(), strict=False):
         visitation_heatmap(panel, ax=ax, vmax=vmax)
+    for ax in axes.ravel()[len(panels) :]:
+        ax.set_axis_off()
     fig.suptitle(title)
     fig.tight_layout()
     return fig
