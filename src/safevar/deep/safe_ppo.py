@@ -199,7 +199,7 @@ class Config:
         "reward r - mv_lambda r^2 + 2 mv_lambda r y, y the rollout's mean reward; needs psi = 0)",
     )
     mv_lambda: float = arg(
-        0.0, "MVPI's risk weight lambda (objective mvpi), in units of the reward after reward_scale"
+        0.0, "MVPI's risk weight lambda (objective mvpi), in units of 1 / (reward after reward_scale)"
     )
     action_noise: float = arg(
         0.0, "std of Gaussian noise added to every action inside the environment (MVPI's protocol: 0.1)"

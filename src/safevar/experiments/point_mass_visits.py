@@ -36,7 +36,9 @@ def point_mass_env(env_id: str) -> Any | None:
     return base if isinstance(base, FrozenPointMassEnv) else None
 
 
-def test_visits(ckpt: dict[str, Any], geometry: Any, episodes: int = TEST_EPISODES) -> dict[str, np.ndarray]:
+def rollout_visits(
+    ckpt: dict[str, Any], geometry: Any, episodes: int = TEST_EPISODES
+) -> dict[str, np.ndarray]:
     """Visit counts ``[rows * b, cols * b]``, the frozen share of the steps and the returns of ``episodes`` test
     episodes of a checkpoint's policy."""
     from safevar.deep.safe_ppo import evaluate
@@ -61,7 +63,7 @@ def test_visits(ckpt: dict[str, Any], geometry: Any, episodes: int = TEST_EPISOD
 def job_arrays(ckpts: list[dict[str, Any]], geometry: Any) -> dict[str, np.ndarray]:
     """The test arrays of a job's trials, with a leading trials axis: ``test_visits``, ``test_frozen_fraction``,
     ``test_returns``."""
-    runs = [test_visits(ckpt, geometry) for ckpt in ckpts]
+    runs = [rollout_visits(ckpt, geometry) for ckpt in ckpts]
     return {
         "test_visits": np.stack([r["visits"] for r in runs]),
         "test_frozen_fraction": np.array([float(r["frozen_fraction"]) for r in runs]),
