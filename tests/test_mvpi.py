@@ -192,3 +192,18 @@ def test_cli_trains_mvpi_and_safe_ppo_on_frozen_point_mass_and_evaluates(tmp_pat
     )
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "objective mvpi takes psi = 0" in err and not bad.exists()
+
+
+def test_a_map_of_ones_own_trains_through_a_module_prefixed_id(tmp_path, monkeypatch):
+    (tmp_path / "my_frozen_map.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register(id='MyFrozenBridge-v0', entry_point='safevar.envs.frozen_point_mass:FrozenPointMassEnv',\n"
+        "             kwargs={'layout': 'bridge'}, max_episode_steps=30)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    out = tmp_path / "bridge"
+    flags = [f if f != POINT_MASS else "my_frozen_map:MyFrozenBridge-v0" for f in CLI_FLAGS]
+    assert main(["train", "safe-ppo", "--action-noise", "0.1", "--out", str(out), *flags]) == 0
+    result = next((out / ".jobs").rglob("result.npz"))
+    assert np.load(result)["test_visits"].shape == (1, 7 * 4, 13 * 4)  # the bridge map, 4 bins per cell
+    assert (out / "visitation.png").is_file()
