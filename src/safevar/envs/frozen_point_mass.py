@@ -27,7 +27,7 @@ _COLOURS = {
 class FrozenPointMassEnv(gym.Env):
     """
     ## Description
-    The continuous-control analogue of ``safevar/FourRoomsEnv``: a point mass moves through the walls of a Four
+    The continuous-control analogue of ``safevar/FourRooms-v0``: a point mass moves through the walls of a Four
     Rooms map (any map of the same ASCII format; every wall cell is solid), the frozen cells pay Gaussian noise per
     unit of time spent on them and the goal cell pays ``goal_reward`` and ends the episode. As in the tabular domain,
     the route through the frozen hallway has the same mean but a much higher variance than the safe one.
