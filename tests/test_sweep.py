@@ -292,3 +292,21 @@ def test_a_missing_extra_is_one_line_saying_what_to_install(tmp_path, module, ar
     assert done.returncode == 2, done.stderr
     assert done.stderr.count("\n") == 1 and f"pip install 'safevar[{extra}]'" in done.stderr, done.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_a_plan_written_before_a_config_gained_a_field_still_resumes():
+    """A field added later at its default (which keeps the old numbers) must not make an old plan 'different'."""
+    import dataclasses
+
+    from safevar.config import config_to_dict
+    from safevar.experiments.algorithms import get
+
+    config = config_to_dict(get("safe-ac").config_class()())
+    new = {"jobs": [{"id": "a", "algorithm": "safe-ac", "config": config, "workdir": "x"}]}
+    old_config = dict(config)
+    field = dataclasses.fields(get("safe-ac").config_class())[-1].name
+    del old_config[field]
+    old = {"jobs": [{"id": "a", "algorithm": "safe-ac", "config": old_config, "workdir": "y"}]}
+    assert sweep._comparable(old) == sweep._comparable(new)
+    changed = {"jobs": [{**new["jobs"][0], "config": {**config, "psi": config["psi"] + 1}}]}
+    assert sweep._comparable(changed) != sweep._comparable(new)
