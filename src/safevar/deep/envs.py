@@ -4,8 +4,17 @@ A batch of K trials with E envs each steps one vector env of ``K * E`` envs: env
 belong to trial k and are seeded ``seed_k + i`` (:func:`trial_seeds`), as a single trial seeds its own envs.
 
 A snapshot (:class:`Snapshot`) holds the state of one env: MuJoCo environments (qpos, qvel, act, ctrl, warm start,
-time) and environments whose unwrapped ``state`` attribute is an array (classic control) are restored exactly,
-with their random generator and time-limit counter; any other environment cannot be restored and restarts.
+time), environments whose unwrapped ``state`` attribute is an array (classic control), environments that give their
+own state through ``get_state()`` / ``set_state(state)`` (safevar's MinAtar games) and ALE games made by
+:func:`make_env` (the emulator's state with its random stream, the max-pooling buffers of ``AtariPreprocessing``
+and the ``FrameStackObservation`` queue) are restored exactly, with their random generator and time-limit counter;
+any other environment cannot be restored and restarts.
+
+:func:`make_env` turns an ``ALE/<Game>-v5`` id into the usual Atari pipeline (:data:`ATARI`): the emulator at
+``frameskip=1`` (v5's sticky actions, 0.25, are kept) and ``AtariPreprocessing`` doing the frame skip once (4
+frames, max-pooled over the last two), up to 30 random no-ops at reset, grey 84 x 84 frames, no terminal on life
+loss, then ``FrameStackObservation(4)``: observations ``uint8 [4, 84, 84]`` (a torso scales them by 1/255). v5's
+own truncation, 108,000 frames (27,000 agent steps), stays; ``max_episode_steps`` counts agent steps.
 """
 
 from __future__ import annotations
@@ -17,17 +26,34 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+# The Atari pipeline of make_env for ALE ids (Machado et al. 2018's settings but the life-loss signal, as CleanRL's
+# and SB3's): AtariPreprocessing's arguments and the frame-stack depth.
+ATARI = {
+    "preprocessing": {
+        "noop_max": 30,
+        "frame_skip": 4,
+        "screen_size": 84,
+        "terminal_on_life_loss": False,
+        "grayscale_obs": True,
+        "scale_obs": False,
+    },
+    "frame_stack": 4,
+}
+
 
 class Snapshot(gym.Wrapper):
     """Reads and writes the state of the wrapped env, so that a resumed run continues the same episodes."""
 
-    def _time_limit(self) -> gym.wrappers.TimeLimit | None:
+    def _wrapper(self, cls: type) -> Any:
         env = self.env
         while isinstance(env, gym.Wrapper):
-            if isinstance(env, gym.wrappers.TimeLimit):
+            if isinstance(env, cls):
                 return env
             env = env.env
         return None
+
+    def _time_limit(self) -> gym.wrappers.TimeLimit | None:
+        return self._wrapper(gym.wrappers.TimeLimit)
 
     def get_snapshot(self) -> dict[str, Any]:
         base = self.env.unwrapped
@@ -41,6 +67,12 @@ class Snapshot(gym.Wrapper):
             for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart"):
                 out[name] = torch.from_numpy(np.array(getattr(data, name), np.float64))
             out["time"] = float(data.time)
+        elif callable(getattr(base, "get_state", None)) and callable(getattr(base, "set_state", None)):
+            out["kind"] = "env_state"
+            out["state"] = base.get_state()
+        elif hasattr(base, "ale") and hasattr(base.ale, "cloneState"):
+            out["kind"] = "ale"
+            out.update(self._ale_state(base))
         elif isinstance(getattr(base, "state", None), np.ndarray | tuple | list):
             out["kind"] = "state"
             out["state"] = torch.from_numpy(np.array(base.state, np.float64))
@@ -59,16 +91,74 @@ class Snapshot(gym.Wrapper):
             for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart"):
                 getattr(base.data, name)[:] = snap[name].numpy()
             base.data.time = snap["time"]
+        elif snap["kind"] == "env_state":
+            base.set_state(snap["state"])
+        elif snap["kind"] == "ale":
+            self._set_ale_state(base, snap)
         else:
             base.state = snap["state"].numpy().copy()
         return True
 
 
+    def _ale_state(self, base: Any) -> dict[str, Any]:
+        """The emulator (with its random stream) and the preprocessing and frame-stack buffers."""
+        out: dict[str, Any] = {"ale": _bytes_tensor(base.ale.cloneState(include_rng=True).serialize())}
+        prep = self._wrapper(gym.wrappers.AtariPreprocessing)
+        if prep is not None:
+            out["obs_buffer"] = [torch.from_numpy(b.copy()) for b in prep.obs_buffer]
+            out["lives"], out["game_over"] = int(prep.lives), bool(prep.game_over)
+        stack = self._wrapper(gym.wrappers.FrameStackObservation)
+        if stack is not None:
+            out["obs_queue"] = [torch.from_numpy(np.array(o)) for o in stack.obs_queue]
+            out["padding_value"] = torch.from_numpy(np.array(stack.padding_value))
+        return out
+
+    def _set_ale_state(self, base: Any, snap: dict[str, Any]) -> None:
+        from ale_py import ALEState
+
+        base.ale.restoreState(ALEState(snap["ale"].numpy().tobytes()))
+        prep = self._wrapper(gym.wrappers.AtariPreprocessing)
+        if prep is not None:
+            for buffer, saved in zip(prep.obs_buffer, snap["obs_buffer"], strict=True):
+                buffer[...] = saved.numpy()
+            prep.lives, prep.game_over = snap["lives"], snap["game_over"]
+        stack = self._wrapper(gym.wrappers.FrameStackObservation)
+        if stack is not None:
+            stack.obs_queue.clear()
+            stack.obs_queue.extend(o.numpy().copy() for o in snap["obs_queue"])
+            stack.padding_value = snap["padding_value"].numpy().copy()
+
+
+def _bytes_tensor(data: bytes) -> torch.Tensor:
+    return torch.frombuffer(bytearray(data), dtype=torch.uint8).clone()
+
+
+def is_ale_id(env_id: str) -> bool:
+    return env_id.startswith("ALE/")
+
+
 def make_env(env_id: str, max_episode_steps: int = 0) -> gym.Env:
+    """``gym.make(env_id)`` wrapped in :class:`Snapshot`; an ALE id gets the Atari pipeline (:data:`ATARI`)."""
     kwargs: dict[str, Any] = {"disable_env_checker": True}
+    if is_ale_id(env_id):
+        return Snapshot(_make_atari(env_id, max_episode_steps, kwargs))
     if max_episode_steps:
         kwargs["max_episode_steps"] = max_episode_steps
     return Snapshot(gym.make(env_id, **kwargs))
+
+
+def _make_atari(env_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> gym.Env:
+    try:
+        import ale_py
+    except ImportError:  # pragma: no cover - ale-py is in the deep extra
+        raise ValueError(f"{env_id} needs ale-py: pip install 'safevar[deep]'") from None
+    gym.register_envs(ale_py)
+    env = gym.make(env_id, frameskip=1, **kwargs)  # the frame skip happens once, in AtariPreprocessing
+    env = gym.wrappers.AtariPreprocessing(env, **ATARI["preprocessing"])
+    env = gym.wrappers.FrameStackObservation(env, ATARI["frame_stack"])
+    if max_episode_steps:  # in agent steps, outside the frame skip
+        env = gym.wrappers.TimeLimit(env, max_episode_steps)
+    return env
 
 
 def _env_factory(env_id: str, max_episode_steps: int) -> Callable[[], gym.Env]:
@@ -82,18 +172,22 @@ def make_vector_env(
     max_episode_steps: int = 0,
     async_envs: bool = False,
     agent: str = "Safe PPO",
+    discrete_actions: bool = False,
 ) -> gym.vector.VectorEnv:
-    """``num_envs`` copies of ``env_id`` (same-step autoreset); a non-Box action or observation space is an error."""
+    """``num_envs`` copies of ``env_id`` (same-step autoreset); a non-Box observation space is an error, and so is
+    a non-Box action space unless ``discrete_actions`` (then a ``Discrete`` one is accepted too)."""
     fns = [_env_factory(env_id, max_episode_steps) for _ in range(num_envs)]
     cls = gym.vector.AsyncVectorEnv if async_envs else gym.vector.SyncVectorEnv
     try:
         envs = cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     except gym.error.Error as exc:
         raise ValueError(f"cannot make environment {env_id!r}: {exc}") from None
-    if not isinstance(envs.single_action_space, gym.spaces.Box):
+    allowed = (gym.spaces.Box, gym.spaces.Discrete) if discrete_actions else (gym.spaces.Box,)
+    if not isinstance(envs.single_action_space, allowed):
         envs.close()
+        needs = "Box or Discrete" if discrete_actions else "Box"
         raise ValueError(
-            f"{env_id} has a {type(envs.single_action_space).__name__} action space; {agent} needs Box"
+            f"{env_id} has a {type(envs.single_action_space).__name__} action space; {agent} needs {needs}"
         )
     if not isinstance(envs.single_observation_space, gym.spaces.Box):
         envs.close()

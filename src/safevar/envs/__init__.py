@@ -1,23 +1,38 @@
 """Environments: the paper's Four Rooms with a frozen hallway, and exact tabular models of finite MDPs."""
 
 from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, FourRoomsEnv, build_model, parse_layout
+from safevar.envs.minatar import GAMES as MINATAR_GAMES
+from safevar.envs.minatar import MAX_EPISODE_STEPS as MINATAR_MAX_EPISODE_STEPS
+from safevar.envs.minatar import MinAtarEnv
 from safevar.envs.model import SparseModel, TabularModel, from_toy_text, make_model
 
 ENV_ID = "safevar/FourRooms-v0"
+MINATAR_IDS = {f"safevar/MinAtar-{name}-v1": game for name, game in MINATAR_GAMES.items()}
 
 
 def register_envs() -> None:
-    """Register ``safevar/FourRooms-v0`` with Gymnasium (idempotent; runs on ``import safevar``)."""
+    """Register ``safevar/FourRooms-v0`` and ``safevar/MinAtar-<Game>-v1`` with Gymnasium (idempotent; runs on
+    ``import safevar``; the MinAtar ids need the ``minatar`` package only when made)."""
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="safevar.envs.four_rooms:FourRoomsEnv", max_episode_steps=500)
+    for env_id, game in MINATAR_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="safevar.envs.minatar:MinAtarEnv",
+                kwargs={"game": game},
+                max_episode_steps=MINATAR_MAX_EPISODE_STEPS,
+            )
 
 
 __all__ = [
     "ENV_ID",
     "FOUR_ROOMS_FROZEN",
     "FourRoomsEnv",
+    "MINATAR_IDS",
+    "MinAtarEnv",
     "SparseModel",
     "TabularModel",
     "build_model",
