@@ -99,7 +99,6 @@ class Snapshot(gym.Wrapper):
             base.state = snap["state"].numpy().copy()
         return True
 
-
     def _ale_state(self, base: Any) -> dict[str, Any]:
         """The emulator (with its random stream) and the preprocessing and frame-stack buffers."""
         out: dict[str, Any] = {"ale": _bytes_tensor(base.ale.cloneState(include_rng=True).serialize())}

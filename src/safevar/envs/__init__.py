@@ -1,6 +1,14 @@
 """Environments: the paper's Four Rooms with a frozen hallway, and exact tabular models of finite MDPs."""
 
-from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, FourRoomsEnv, build_model, parse_layout
+from safevar.envs.four_rooms import (
+    FOUR_ROOMS_FROZEN,
+    OBS_MODES,
+    FourRoomsEnv,
+    build_model,
+    observations_of_states,
+    parse_layout,
+    state_of_observation,
+)
 from safevar.envs.minatar import GAMES as MINATAR_GAMES
 from safevar.envs.minatar import MAX_EPISODE_STEPS as MINATAR_MAX_EPISODE_STEPS
 from safevar.envs.minatar import MinAtarEnv
@@ -33,11 +41,14 @@ __all__ = [
     "FourRoomsEnv",
     "MINATAR_IDS",
     "MinAtarEnv",
+    "OBS_MODES",
     "SparseModel",
     "TabularModel",
     "build_model",
     "from_toy_text",
     "make_model",
+    "observations_of_states",
     "parse_layout",
     "register_envs",
+    "state_of_observation",
 ]

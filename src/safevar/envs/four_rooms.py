@@ -61,6 +61,8 @@ UP, DOWN, LEFT, RIGHT = 0, 1, 2, 3
 MOVES = np.array([(-1, 0), (1, 0), (0, -1), (0, 1)])
 ACTION_NAMES = ("up", "down", "left", "right")
 SLIP_MODES = ("action", "neighbour")
+OBS_MODES = ("index", "onehot", "pixels")
+PIXEL_CHANNELS = ("wall", "agent", "goal")  # the channels of obs_mode="pixels", in order
 
 _WALL, _FROZEN, _GOAL, _START, _FREE = set("w#"), set("fF"), set("G"), set("S"), set(" .")
 
@@ -218,6 +220,61 @@ def build_model(
     )
 
 
+def observation_space_of(model: TabularModel, obs_mode: str = "index") -> spaces.Space:
+    """The observation space of ``obs_mode`` on ``model`` (see :class:`FourRoomsEnv`)."""
+    if obs_mode == "index":
+        return spaces.Discrete(model.n_states)
+    if obs_mode == "onehot":
+        return spaces.Box(0.0, 1.0, (model.n_states,), np.float32)
+    if obs_mode == "pixels":
+        return spaces.Box(0.0, 1.0, (len(PIXEL_CHANNELS), *model.grid_shape), np.float32)
+    raise ValueError(f"obs_mode must be one of {', '.join(OBS_MODES)}, got {obs_mode!r}")
+
+
+def observations_of_states(
+    model: TabularModel, obs_mode: str, states: np.ndarray | None = None
+) -> np.ndarray:
+    """The observations of ``states`` (default: every state), ``[N, *shape]`` (``[N]`` ints for ``"index"``): row
+    ``i`` is what the env shows in state ``states[i]``. A network applied to all of them gives a policy ``[S, A]``
+    that :mod:`safevar.exact` evaluates exactly."""
+    observation_space_of(model, obs_mode)  # validates obs_mode
+    states = np.arange(model.n_states) if states is None else np.asarray(states, dtype=np.int64)
+    if obs_mode == "index":
+        return states.copy()
+    if obs_mode == "onehot":
+        return np.eye(model.n_states, dtype=np.float32)[states]
+    background = np.zeros((len(PIXEL_CHANNELS), *model.grid_shape), np.float32)
+    background[0][model.walls] = 1.0
+    for g in np.flatnonzero(model.terminal):
+        background[2][tuple(model.cells[g])] = 1.0
+    images = np.repeat(background[None], len(states), axis=0)
+    images[np.arange(len(states)), 1, model.cells[states, 0], model.cells[states, 1]] = 1.0
+    return images
+
+
+def state_of_observation(model: TabularModel, obs: np.ndarray | int, obs_mode: str) -> int:
+    """The tabular state that an observation of ``obs_mode`` shows (the inverse of :func:`observations_of_states`);
+    anything that is not exactly the observation of a state of ``model`` raises ``ValueError``."""
+    observation_space_of(model, obs_mode)
+    if obs_mode == "index":
+        s = int(obs)  # type: ignore[arg-type]
+        if not 0 <= s < model.n_states:
+            raise ValueError(f"state index {s} outside 0..{model.n_states - 1}")
+        return s
+    obs = np.asarray(obs)
+    s = -1
+    if obs_mode == "onehot" and obs.shape == (model.n_states,):
+        s = int(np.argmax(obs))
+    elif obs_mode == "pixels" and obs.shape == (len(PIXEL_CHANNELS), *model.grid_shape):
+        hits = np.argwhere(obs[1] == 1.0)
+        if len(hits) == 1:
+            match = np.flatnonzero((model.cells == hits[0]).all(axis=1))
+            s = int(match[0]) if len(match) else -1
+    if s < 0 or not np.array_equal(obs, observations_of_states(model, obs_mode, np.array([s]))[0]):
+        raise ValueError(f"not the {obs_mode} observation of a state of this map")
+    return s
+
+
 class FourRoomsEnv(gym.Env):
     """
     ## Description
@@ -233,8 +290,14 @@ class FourRoomsEnv(gym.Env):
     uniformly random free neighbour of its cell, which can be the intended one.
 
     ## Observation Space
-    ``Discrete(S)``: the index of the agent's free cell, row-major over the map's free cells (the default map has 104;
-    the top hallway is state 25, the goal state 62).
+    ``obs_mode="index"`` (the default): ``Discrete(S)``, the index of the agent's free cell, row-major over the map's
+    free cells (the default map has 104; the top hallway is state 25, the goal state 62).
+    ``obs_mode="onehot"``: ``Box(0, 1, (S,), float32)``, the one-hot vector of that index.
+    ``obs_mode="pixels"``: ``Box(0, 1, (3, rows, cols), float32)``, channels first: walls, the agent's cell, the
+    goal (:data:`PIXEL_CHANNELS`; the frozen cells are not drawn, as the index does not show them either).
+    Every observation is exactly one state of the tabular model and back: :func:`observations_of_states` and
+    :func:`state_of_observation` (also ``env.unwrapped.observation(s)`` and ``env.unwrapped.state_of(obs)``),
+    so a deep agent's policy on these observations can be evaluated exactly with :mod:`safevar.exact`.
 
     ## Starting State
     Uniform over the cells marked ``S``, or, when none is marked, over every free cell but the goal (frozen cells
@@ -255,7 +318,8 @@ class FourRoomsEnv(gym.Env):
     ## Arguments
     ```python
     gymnasium.make("safevar/FourRooms-v0", layout=FOUR_ROOMS_FROZEN, slip=0.2, slip_mode="action",
-                   frozen_std=8.0, goal_reward=50.0, render_mode=None, max_episode_steps=500)
+                   frozen_std=8.0, goal_reward=50.0, obs_mode="index", render_mode=None,
+                   max_episode_steps=500)
     ```
     ``layout`` is a name of ``MAPS`` (``"four-rooms"``, ``"bridge"``, ``"ledge"``) or an ASCII map: ``w`` or ``#``
     wall, ``f`` or ``F`` frozen, ``G`` goal (exactly one), ``S`` start cells (optional), space or ``.`` free; the
@@ -275,6 +339,7 @@ class FourRoomsEnv(gym.Env):
         frozen_std: float = 8.0,
         goal_reward: float = 50.0,
         render_mode: str | None = None,
+        obs_mode: str = "index",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -283,7 +348,9 @@ class FourRoomsEnv(gym.Env):
         self.model = build_model(layout, slip, slip_mode, frozen_std, goal_reward)
         self.layout, self.slip, self.slip_mode = layout, slip, slip_mode
         self.render_mode = render_mode
-        self.observation_space = spaces.Discrete(self.model.n_states)
+        self.obs_mode = obs_mode
+        self.observation_space = observation_space_of(self.model, obs_mode)
+        self._observations = None if obs_mode == "index" else observations_of_states(self.model, obs_mode)
         self.action_space = spaces.Discrete(4)
         sparse = self.model.sparse()
         self._next, self._cum = sparse.next_state, sparse.cum_prob
@@ -296,7 +363,7 @@ class FourRoomsEnv(gym.Env):
         super().reset(seed=seed)
         self.s = int(np.searchsorted(self._start_cum, self.np_random.random(), side="right"))
         self.last_action = None
-        return self.s, {"prob": float(self.model.start[self.s])}
+        return self.observation(self.s), {"prob": float(self.model.start[self.s])}
 
     def step(self, action):
         if not self.action_space.contains(action):
@@ -313,7 +380,15 @@ class FourRoomsEnv(gym.Env):
         self.s, self.last_action = nxt, a
         terminated = bool(self.model.terminal[nxt])
         info = {"prob": float(self.model.P[s, a, nxt]), "frozen": bool(self.model.frozen[s])}
-        return nxt, reward, terminated, False, info
+        return self.observation(nxt), reward, terminated, False, info
+
+    def observation(self, s: int):
+        """What the env shows in state ``s`` (the index itself in ``"index"`` mode, else a fresh array)."""
+        return int(s) if self._observations is None else self._observations[s].copy()
+
+    def state_of(self, obs) -> int:
+        """The state an observation shows (:func:`state_of_observation`)."""
+        return state_of_observation(self.model, obs, self.obs_mode)
 
     # -- rendering (numpy only, no pygame) -------------------------------------------------------------------
     def render(self):

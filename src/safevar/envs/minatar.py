@@ -97,7 +97,9 @@ class MinAtarEnv(gym.Env):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
-        self.game = Environment(game, sticky_action_prob=sticky_action_prob, difficulty_ramping=difficulty_ramping)
+        self.game = Environment(
+            game, sticky_action_prob=sticky_action_prob, difficulty_ramping=difficulty_ramping
+        )
         self.render_mode = render_mode
         self.action_set = list(self.game.minimal_action_set())
         self.action_names = tuple(ACTION_LETTERS[a] for a in self.action_set)
@@ -112,7 +114,8 @@ class MinAtarEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None or not self._seeded:
-            self.game.seed(int(self.np_random.integers(2**32 - 1)))  # one stream for sticky actions and the game
+            # one stream for the sticky actions and the game, drawn from Gymnasium's seeded generator
+            self.game.seed(int(self.np_random.integers(2**32 - 1)))
             self._seeded = True
         self.game.last_action = 0
         self.game.reset()

@@ -1,0 +1,102 @@
+"""Forward + backward time of one minibatch through the batched torsos (``safevar.deep.torsos``), K = 1 and K = 5.
+
+    PYTHONPATH=src .venv/bin/python benchmarks/bench_torsos.py [--rows 256] [--repeats 20] [--threads 1]
+
+For each torso (``minatar`` on ``[4, 10, 10]``, ``nature`` on ``[4, 84, 84]``, ``mlp`` on ``[104]``) and each K:
+the median over ``--repeats`` of ``torso(x).square().mean()`` forward and backward on ``x [K, rows, *obs]``, for
+
+* **ours**: :func:`safevar.deep.torsos.make_torso` (im2col with ``Tensor.unfold`` and one ``baddbmm`` per
+  convolution; trial k's numbers do not depend on K);
+* **grouped**: the same network with each convolution as one grouped ``F.conv2d`` over ``[rows, K * C, H, W]``
+  (``groups=K``), the obvious alternative, whose numbers for trial k depend on K on this CPU (last bits).
+
+Printed side by side from one run: milliseconds per minibatch, per trial (ms / K), and ours / grouped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+
+import safevar.deep  # noqa: F401  (MKL_CBWR before the first matrix product)
+from safevar.deep.torsos import BatchedConv2d, ChannelsLast, ConvFlatten, make_torso
+
+CASES = [("minatar", (4, 10, 10)), ("nature", (4, 84, 84)), ("mlp", (104,))]
+
+
+class GroupedConv(torch.nn.Module):
+    """The same parameters as a :class:`BatchedConv2d`, run as a grouped convolution on channels-first input."""
+
+    def __init__(self, conv: BatchedConv2d) -> None:
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [K, rows, C, H, W] -> [K, rows, out, H', W']
+        trials, rows, channels, height, width = x.shape
+        weight = self.conv.weight
+        flat = x.transpose(0, 1).reshape(rows, trials * channels, height, width)
+        y = F.conv2d(
+            flat,
+            weight.reshape(-1, *weight.shape[2:]),
+            self.conv.bias.reshape(-1),
+            stride=self.conv.stride,
+            groups=trials,
+        )
+        return y.view(rows, trials, -1, *y.shape[2:]).transpose(0, 1)
+
+
+def grouped_version(torso: torch.nn.Sequential) -> torch.nn.Sequential:
+    layers = []
+    for layer in torso:
+        if isinstance(layer, BatchedConv2d):
+            layers.append(GroupedConv(layer))
+        elif isinstance(layer, ChannelsLast):
+            continue
+        elif isinstance(layer, ConvFlatten):
+            layers.append(torch.nn.Flatten(2))
+        else:
+            layers.append(layer)
+    return torch.nn.Sequential(*layers)
+
+
+def time_one(net: torch.nn.Module, x: torch.Tensor, repeats: int) -> float:
+    times = []
+    for i in range(repeats + 2):
+        start = time.perf_counter()
+        net(x).square().mean().backward()
+        if i >= 2:  # two warm-up passes
+            times.append(time.perf_counter() - start)
+        net.zero_grad(set_to_none=True)
+    return statistics.median(times) * 1000
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rows", type=int, default=256, help="minibatch rows per trial")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (safevar trains with 1)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"rows {args.rows} per trial, {args.threads} torch thread(s), median of {args.repeats}")
+    print(f"{'torso':8} {'K':>2} {'ours ms':>9} {'ms/trial':>9} {'grouped ms':>11} {'ours/grouped':>13}")
+    for kind, shape in CASES:
+        for trials in (1, 5):
+            generators = [torch.Generator().manual_seed(k) for k in range(trials)]
+            torso = make_torso(kind, generators, shape)
+            x = torch.rand(trials, args.rows, *shape) * (255.0 if kind == "nature" else 1.0)
+            ours = time_one(torso, x, args.repeats)
+            if kind == "mlp":
+                print(f"{kind:8} {trials:>2} {ours:9.2f} {ours / trials:9.2f} {'-':>11} {'-':>13}")
+                continue
+            grouped = time_one(grouped_version(torso), x, args.repeats)
+            print(
+                f"{kind:8} {trials:>2} {ours:9.2f} {ours / trials:9.2f} {grouped:11.2f} {ours / grouped:13.2f}"
+            )
+
+
+if __name__ == "__main__":
+    main()
