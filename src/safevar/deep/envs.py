@@ -152,7 +152,9 @@ def _make_atari(env_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> 
     except ImportError:  # pragma: no cover - ale-py is in the deep extra
         raise ValueError(f"{env_id} needs ale-py: pip install 'safevar[deep]'") from None
     gym.register_envs(ale_py)
-    env = gym.make(env_id, frameskip=1, **kwargs)  # the frame skip happens once, in AtariPreprocessing
+    # the frame skip happens once, in AtariPreprocessing, which reads the grey screen itself: the base env's own
+    # observation is unused, and grey is the cheaper one to render (8% of the step time measured here)
+    env = gym.make(env_id, frameskip=1, obs_type="grayscale", **kwargs)
     env = gym.wrappers.AtariPreprocessing(env, **ATARI["preprocessing"])
     env = gym.wrappers.FrameStackObservation(env, ATARI["frame_stack"])
     if max_episode_steps:  # in agent steps, outside the frame skip
