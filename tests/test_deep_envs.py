@@ -3,6 +3,7 @@ the Gymnasium contract, seeded determinism, and snapshots that resume the same e
 
 from __future__ import annotations
 
+import importlib.util
 import io
 
 import gymnasium as gym
@@ -19,6 +20,9 @@ from safevar.envs import (
     observations_of_states,
     state_of_observation,
 )
+
+# MinAtar, ale-py and torch come with the deep extra: those tests are marked and skipped without them.
+NO_MINATAR = importlib.util.find_spec("minatar") is None
 
 CHANNELS = {"breakout": 4, "asterix": 4, "freeway": 7, "seaquest": 10, "space_invaders": 6}
 ACTIONS = {
@@ -71,6 +75,8 @@ def through_checkpoint(snapshot):
 # -- MinAtar --------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 @pytest.mark.parametrize("env_id", sorted(MINATAR_IDS))
 def test_minatar_passes_check_env_and_has_the_documented_spaces(env_id):
     game = MINATAR_IDS[env_id]
@@ -86,6 +92,23 @@ def test_minatar_passes_check_env_and_has_the_documented_spaces(env_id):
     env.close()
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
+def test_minatar_renders_rgb_and_refuses_bad_arguments():
+    env = gym.make("safevar/MinAtar-Seaquest-v1", render_mode="rgb_array")
+    env.reset(seed=0)
+    image = env.render()
+    assert image.shape == (160, 160, 3) and image.dtype == np.uint8 and image.any()
+    with pytest.raises(ValueError, match="sticky_action_prob must be in"):
+        gym.make("safevar/MinAtar-Breakout-v1", sticky_action_prob=1.5)
+    with pytest.raises(ValueError, match="unknown MinAtar game 'pong'"):
+        gym.make("safevar/MinAtar-Breakout-v1", game="pong")
+    with pytest.raises(ValueError, match="action must be in 0..2"):
+        gym.make("safevar/MinAtar-Breakout-v1").unwrapped.step(3)
+
+
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 @pytest.mark.parametrize("game", ["breakout", "seaquest"])
 def test_minatar_is_minatars_own_game_with_sticky_actions_channels_first(game):
     # The same random stream drives MinAtar's raw Environment (sticky 0.1, ramping) and ours: identical frames.
@@ -108,6 +131,8 @@ def test_minatar_is_minatars_own_game_with_sticky_actions_channels_first(game):
             break
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 @pytest.mark.parametrize("env_id", sorted(MINATAR_IDS))
 def test_minatar_seeded_runs_are_deterministic(env_id):
     actions = np.random.default_rng(0).integers(gym.make(env_id).action_space.n, size=400)
@@ -118,6 +143,8 @@ def test_minatar_seeded_runs_are_deterministic(env_id):
     assert not same(first, other)
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 def test_minatar_time_limit_is_a_truncation():
     env = gym.make("safevar/MinAtar-Freeway-v1", max_episode_steps=30)  # Freeway runs 2,500 frames on its own
     env.reset(seed=0)
@@ -126,6 +153,8 @@ def test_minatar_time_limit_is_a_truncation():
     assert all(f == (False, False) for f in flags[:-1])
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 @pytest.mark.parametrize("env_id", sorted(MINATAR_IDS))
 def test_minatar_snapshot_resumes_the_same_episodes_exactly(env_id):
     pytest.importorskip("torch")
@@ -145,6 +174,8 @@ def test_minatar_snapshot_resumes_the_same_episodes_exactly(env_id):
     assert same(rollout(resumed, future), expected)
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 def test_minatar_snapshot_restores_the_time_limit_counter():
     pytest.importorskip("torch")
     from safevar.deep.envs import make_env
@@ -161,6 +192,8 @@ def test_minatar_snapshot_restores_the_time_limit_counter():
     assert flags == [False] * 9 + [True]
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 def test_minatar_state_of_another_game_is_refused():
     a = gym.make("safevar/MinAtar-Breakout-v1").unwrapped
     b = gym.make("safevar/MinAtar-Asterix-v1").unwrapped
@@ -170,6 +203,8 @@ def test_minatar_state_of_another_game_is_refused():
         b.set_state(a.get_state())
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
 def test_vector_env_takes_discrete_actions_only_when_asked():
     pytest.importorskip("torch")
     from safevar.deep.envs import make_vector_env
@@ -197,6 +232,7 @@ def ale_env():
     env.close()
 
 
+@pytest.mark.deep
 def test_ale_pipeline_has_the_standard_shapes_and_frame_skip(ale_env):
     assert ale_env.observation_space == gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
     assert ale_env.action_space == gym.spaces.Discrete(4)
@@ -218,6 +254,7 @@ def test_ale_pipeline_has_the_standard_shapes_and_frame_skip(ale_env):
     assert not np.array_equal(obs[0], obs[3])
 
 
+@pytest.mark.deep
 def test_ale_seeded_runs_are_deterministic_and_snapshots_resume_exactly(ale_env):
     from safevar.deep.envs import make_env
 
@@ -237,7 +274,9 @@ def test_ale_seeded_runs_are_deterministic_and_snapshots_resume_exactly(ale_env)
     assert same(rollout(resumed, future), expected)
 
 
+@pytest.mark.deep
 def test_ale_time_limit_counts_agent_steps():
+    pytest.importorskip("torch")
     pytest.importorskip("ale_py")
     pytest.importorskip("cv2")
     from safevar.deep.envs import make_env
@@ -248,6 +287,7 @@ def test_ale_time_limit_counts_agent_steps():
     assert flags == [False] * 9 + [True]
 
 
+@pytest.mark.deep
 def test_make_env_leaves_other_ids_alone():
     pytest.importorskip("torch")
     from safevar.deep.envs import make_env

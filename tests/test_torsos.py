@@ -54,6 +54,7 @@ def inputs(kind, shape, trials, rows, seed=0):
         ("minatar", (7, 10, 10), 128),
         ("minatar", (10, 10, 10), 128),
         ("minatar", (6, 10, 10), 128),
+        ("minatar", (3, 13, 13), 128),  # Four Rooms pixels
         ("nature", (4, 84, 84), 512),
     ],
 )
