@@ -10,7 +10,10 @@ the median over ``--repeats`` of ``torso(x).square().mean()`` forward and backwa
 * **grouped**: the same network with each convolution as one grouped ``F.conv2d`` over ``[rows, K * C, H, W]``
   (``groups=K``), the obvious alternative, whose numbers for trial k depend on K on this CPU (last bits).
 
-Printed side by side from one run: milliseconds per minibatch, per trial (ms / K), and ours / grouped.
+Printed side by side from one run: milliseconds per minibatch, per trial (ms / K), and ours / grouped. Then, for
+the two CNN torsos, how far trial k's output in a batch of 5 is from the same trial alone (a batch of 1), for ours
+and for the grouped convolution: the largest difference relative to the output's largest magnitude (0 means the
+same bits).
 """
 
 from __future__ import annotations
@@ -74,6 +77,25 @@ def time_one(net: torch.nn.Module, x: torch.Tensor, repeats: int) -> float:
     return statistics.median(times) * 1000
 
 
+def batch_dependence(kind: str, shape: tuple[int, ...], rows: int, grouped: bool) -> float:
+    """max over k of max |y_k(K=5) - y_k(K=1)| / max |y_k(K=5)|."""
+    trials = 5
+    x = torch.rand(trials, rows, *shape, generator=torch.Generator().manual_seed(0))
+    x = x * (255.0 if kind == "nature" else 1.0)
+
+    def build(seeds: list[int]) -> torch.nn.Module:
+        torso = make_torso(kind, [torch.Generator().manual_seed(s) for s in seeds], shape)
+        return grouped_version(torso) if grouped else torso
+
+    with torch.no_grad():
+        batch = build(list(range(trials)))(x)
+        worst = 0.0
+        for k in range(trials):
+            alone = build([k])(x[k : k + 1])[0]
+            worst = max(worst, float((alone - batch[k]).abs().max() / batch[k].abs().max()))
+    return worst
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rows", type=int, default=256, help="minibatch rows per trial")
@@ -96,6 +118,11 @@ def main() -> None:
             print(
                 f"{kind:8} {trials:>2} {ours:9.2f} {ours / trials:9.2f} {grouped:11.2f} {ours / grouped:13.2f}"
             )
+    print("trial k in a batch of 5 against the batch of 1 (relative difference; 0: the same bits)")
+    for kind, shape in CASES[:2]:
+        ours = batch_dependence(kind, shape, 64, grouped=False)
+        grouped = batch_dependence(kind, shape, 64, grouped=True)
+        print(f"{kind:8} ours {ours:.1e}  grouped {grouped:.1e}")
 
 
 if __name__ == "__main__":

@@ -18,9 +18,10 @@ ParameterBuffer` flattens them unchanged and its per-trial state dicts are those
 ``"nature"`` torso's first entry is the parameter-free scaling, :class:`Scale`).
 
 How the trial axis goes through a convolution. A grouped convolution (``[rows, K * C, H, W]`` with ``groups=K``)
-is the obvious way, but its numbers for trial k depend on K on this CPU (oneDNN picks its algorithm and blocking by
-the whole shape; measured with ``tests/test_torsos.py``'s shapes: differences of about 1e-7 relative, i.e. the
-last bits, in the forward pass). So a convolution here is an explicit im2col: the input is kept channels-last,
+is the obvious way, but its numbers for trial k depend on K on this CPU (the convolution backend picks its
+algorithm and blocking by the whole shape): ``benchmarks/bench_torsos.py`` measured trial k's output in a batch of 5
+against the batch of one at 3e-7 (MinAtar torso) and 9e-7 (Nature CNN) of the output's largest magnitude, i.e. the
+last bits, in the forward pass alone. So a convolution here is an explicit im2col: the input is kept channels-last,
 its patches are gathered with ``Tensor.unfold`` (a copy, no arithmetic) and multiplied by the weights with one
 ``torch.baddbmm`` over the trial axis, the same kernel as ``BatchedLinear``, which with ``MKL_CBWR`` set (importing
 :mod:`safevar.deep` does it) and one torch thread gives trial k the same bits whatever K is. The tests check

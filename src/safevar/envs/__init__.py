@@ -1,4 +1,5 @@
-"""Environments: the paper's Four Rooms with a frozen hallway, and exact tabular models of finite MDPs."""
+"""Environments: the paper's Four Rooms with a frozen hallway (index, one-hot or pixel observations), exact tabular
+models of finite MDPs, and the MinAtar games as Gymnasium environments."""
 
 from safevar.envs.four_rooms import (
     FOUR_ROOMS_FROZEN,
