@@ -217,6 +217,40 @@ def test_vector_env_takes_discrete_actions_only_when_asked():
     envs.close()
 
 
+@pytest.mark.deep
+@pytest.mark.skipif(NO_MINATAR, reason="needs minatar (the deep extra)")
+@pytest.mark.parametrize("env_id", ["safevar/MinAtar-Asterix-v1", "ALE/Pong-v5"])
+def test_vector_env_snapshots_resume_every_sub_env(env_id):
+    pytest.importorskip("torch")
+    if env_id.startswith("ALE/"):
+        pytest.importorskip("ale_py")
+        pytest.importorskip("cv2")
+    from safevar.deep.envs import get_snapshots, make_vector_env, set_snapshots
+
+    def steps(envs, actions):
+        out = []
+        for a in actions:
+            obs, reward, terminated, truncated, _ = envs.step(a)
+            out.append((obs.copy(), reward.copy(), terminated.copy(), truncated.copy()))
+        return out
+
+    envs = make_vector_env(env_id, 2, discrete_actions=True, agent="Safe OC")
+    envs.reset(seed=[4, 5])
+    n = envs.single_action_space.n
+    rng = np.random.default_rng(0)
+    steps(envs, rng.integers(n, size=(60, 2)))
+    snaps = through_checkpoint(get_snapshots(envs))
+    future = rng.integers(n, size=(120, 2))
+    expected = steps(envs, future)
+    resumed = make_vector_env(env_id, 2, discrete_actions=True, agent="Safe OC")
+    resumed.reset(seed=[0, 1])
+    assert set_snapshots(resumed, snaps) == [True, True]
+    for a, b in zip(steps(resumed, future), expected, strict=True):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    envs.close()
+    resumed.close()
+
+
 # -- ALE ------------------------------------------------------------------------------------------------------
 
 
@@ -237,6 +271,9 @@ def test_ale_pipeline_has_the_standard_shapes_and_frame_skip(ale_env):
     assert ale_env.observation_space == gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)
     assert ale_env.action_space == gym.spaces.Discrete(4)
     assert ale_env.unwrapped._frameskip == 1  # the frame skip happens once, in AtariPreprocessing
+    # v5's sticky actions, on every emulator frame, by a wrapper whose state a snapshot holds
+    assert ale_env.unwrapped.spec.kwargs["repeat_action_probability"] == 0.0
+    assert ale_env.get_wrapper_attr("repeat_action_probability") == 0.25
     prep = ale_env.get_wrapper_attr("frame_skip")
     assert prep == 4
     obs, _ = ale_env.reset(seed=0)
@@ -272,6 +309,26 @@ def test_ale_seeded_runs_are_deterministic_and_snapshots_resume_exactly(ale_env)
     resumed.reset(seed=99)
     assert resumed.set_snapshot(snap) is True
     assert same(rollout(resumed, future), expected)
+
+
+@pytest.mark.deep
+def test_ale_snapshot_is_exact_whatever_the_sticky_action(ale_env):
+    # The emulator's own cloned state leaves out the action its sticky rule repeats: with the emulator's sticky
+    # actions (and no StickyAction wrapper), seeds 0 and 2 here diverged after the restore (measured, 16 cases
+    # of seeds 0-3 and 60-63 steps: these two failed).
+    from safevar.deep.envs import make_env
+
+    resumed = make_env("ALE/Breakout-v5")
+    resumed.reset(seed=9)
+    for seed in range(4):
+        rng = np.random.default_rng(62)
+        rollout(ale_env, rng.integers(4, size=62), reset_seed=seed)
+        snap = ale_env.get_snapshot()
+        future = rng.integers(4, size=40)
+        expected = rollout(ale_env, future)
+        resumed.set_snapshot(snap)
+        assert same(rollout(resumed, future), expected), seed
+    resumed.close()
 
 
 @pytest.mark.deep

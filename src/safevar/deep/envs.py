@@ -11,8 +11,10 @@ and the ``FrameStackObservation`` queue) are restored exactly, with their random
 any other environment cannot be restored and restarts.
 
 :func:`make_env` turns an ``ALE/<Game>-v5`` id into the usual Atari pipeline (:data:`ATARI`): the emulator at
-``frameskip=1`` (v5's sticky actions, 0.25, are kept) and ``AtariPreprocessing`` doing the frame skip once (4
-frames, max-pooled over the last two), up to 30 random no-ops at reset, grey 84 x 84 frames, no terminal on life
+``frameskip=1``, v5's sticky actions (0.25 on every emulator frame; done by Gymnasium's ``StickyAction``, since
+the emulator's cloned state leaves out the action its own sticky rule repeats; the one difference: right after a
+reset nothing is repeated, where the emulator may repeat a no-op), ``AtariPreprocessing`` doing the frame skip once
+(4 frames, max-pooled over the last two), up to 30 random no-ops at reset, grey 84 x 84 frames, no terminal on life
 loss, then ``FrameStackObservation(4)``: observations ``uint8 [4, 84, 84]`` (a torso scales them by 1/255). v5's
 own truncation, 108,000 frames (27,000 agent steps), stays; ``max_episode_steps`` counts agent steps.
 """
@@ -38,6 +40,7 @@ ATARI = {
         "scale_obs": False,
     },
     "frame_stack": 4,
+    "sticky_actions": 0.25,  # per emulator frame: v5's repeat_action_probability
 }
 
 
@@ -102,6 +105,11 @@ class Snapshot(gym.Wrapper):
     def _ale_state(self, base: Any) -> dict[str, Any]:
         """The emulator (with its random stream) and the preprocessing and frame-stack buffers."""
         out: dict[str, Any] = {"ale": _bytes_tensor(base.ale.cloneState(include_rng=True).serialize())}
+        sticky = self._wrapper(gym.wrappers.StickyAction)
+        if sticky is not None:
+            last = sticky.last_action
+            out["sticky"] = [None if last is None else int(last), bool(sticky.is_sticky_actions)]
+            out["sticky"] += [int(sticky.num_repeats), int(sticky.repeats_taken)]
         prep = self._wrapper(gym.wrappers.AtariPreprocessing)
         if prep is not None:
             out["obs_buffer"] = [torch.from_numpy(b.copy()) for b in prep.obs_buffer]
@@ -116,6 +124,11 @@ class Snapshot(gym.Wrapper):
         from ale_py import ALEState
 
         base.ale.restoreState(ALEState(snap["ale"].numpy().tobytes()))
+        sticky = self._wrapper(gym.wrappers.StickyAction)
+        if sticky is not None:
+            sticky.last_action, sticky.is_sticky_actions, sticky.num_repeats, sticky.repeats_taken = snap[
+                "sticky"
+            ]
         prep = self._wrapper(gym.wrappers.AtariPreprocessing)
         if prep is not None:
             for buffer, saved in zip(prep.obs_buffer, snap["obs_buffer"], strict=True):
@@ -152,9 +165,13 @@ def _make_atari(env_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> 
     except ImportError:  # pragma: no cover - ale-py is in the deep extra
         raise ValueError(f"{env_id} needs ale-py: pip install 'safevar[deep]'") from None
     gym.register_envs(ale_py)
-    # the frame skip happens once, in AtariPreprocessing, which reads the grey screen itself: the base env's own
-    # observation is unused, and grey is the cheaper one to render (8% of the step time measured here)
-    env = gym.make(env_id, frameskip=1, obs_type="grayscale", **kwargs)
+    # The frame skip happens once, in AtariPreprocessing, which reads the grey screen itself: the base env's own
+    # observation is unused, and grey is the cheaper one to render (8% of the step time measured here). The sticky
+    # actions are Gymnasium's StickyAction on every emulator frame instead of the emulator's own, because the
+    # emulator's cloned state leaves out the previous action that its sticky rule repeats (a restored game then
+    # diverged in 2 of 16 measured cases); the wrapper's state and random stream go into the snapshot.
+    env = gym.make(env_id, frameskip=1, obs_type="grayscale", repeat_action_probability=0.0, **kwargs)
+    env = gym.wrappers.StickyAction(env, ATARI["sticky_actions"])
     env = gym.wrappers.AtariPreprocessing(env, **ATARI["preprocessing"])
     env = gym.wrappers.FrameStackObservation(env, ATARI["frame_stack"])
     if max_episode_steps:  # in agent steps, outside the frame skip
