@@ -200,7 +200,7 @@ def test_minatar_state_of_another_game_is_refused():
     a.reset(seed=0)
     b.reset(seed=0)
     with pytest.raises(ValueError, match="breakout"):
-        b.set_state(a.get_state())
+        b.set_env_state(a.get_env_state())
 
 
 @pytest.mark.deep

@@ -5,7 +5,7 @@ belong to trial k and are seeded ``seed_k + i`` (:func:`trial_seeds`), as a sing
 
 A snapshot (:class:`Snapshot`) holds the state of one env: MuJoCo environments (qpos, qvel, act, ctrl, warm start,
 time), environments whose unwrapped ``state`` attribute is an array (classic control), environments that give their
-own state through ``get_state()`` / ``set_state(state)`` (safevar's MinAtar games) and ALE games made by
+own state through ``get_env_state()`` / ``set_env_state(state)`` (safevar's MinAtar games) and ALE games made by
 :func:`make_env` (the emulator's state with its random stream, the max-pooling buffers of ``AtariPreprocessing``
 and the ``FrameStackObservation`` queue) are restored exactly, with their random generator and time-limit counter;
 any other environment cannot be restored and restarts.
@@ -70,9 +70,9 @@ class Snapshot(gym.Wrapper):
             for name in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart"):
                 out[name] = torch.from_numpy(np.array(getattr(data, name), np.float64))
             out["time"] = float(data.time)
-        elif callable(getattr(base, "get_state", None)) and callable(getattr(base, "set_state", None)):
+        elif callable(getattr(base, "get_env_state", None)):  # and set_env_state: safevar's own envs
             out["kind"] = "env_state"
-            out["state"] = base.get_state()
+            out["state"] = base.get_env_state()
         elif hasattr(base, "ale") and hasattr(base.ale, "cloneState"):
             out["kind"] = "ale"
             out.update(self._ale_state(base))
@@ -95,7 +95,7 @@ class Snapshot(gym.Wrapper):
                 getattr(base.data, name)[:] = snap[name].numpy()
             base.data.time = snap["time"]
         elif snap["kind"] == "env_state":
-            base.set_state(snap["state"])
+            base.set_env_state(snap["state"])
         elif snap["kind"] == "ale":
             self._set_ale_state(base, snap)
         else:

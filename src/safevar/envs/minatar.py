@@ -67,9 +67,9 @@ class MinAtarEnv(gym.Env):
     from fresh entropy, as Gymnasium does.
 
     ## State
-    :meth:`get_state` / :meth:`set_state` read and write the whole game (its variables, the sticky last action and
-    MinAtar's random stream) as plain tensors, numbers and lists, so that a checkpoint can hold it and a resumed
-    run continues the same episode (:class:`safevar.deep.envs.Snapshot`).
+    :meth:`get_env_state` / :meth:`set_env_state` read and write the whole game (its variables, the sticky last
+    action and MinAtar's random stream) as plain tensors, numbers and lists, so that a checkpoint can hold it and a
+    resumed run continues the same episode (:class:`safevar.deep.envs.Snapshot`).
 
     ## Arguments
     ```python
@@ -138,7 +138,7 @@ class MinAtarEnv(gym.Env):
         return np.repeat(np.repeat(image, 16, axis=0), 16, axis=1)
 
     # -- state for checkpoints -------------------------------------------------------------------------------
-    def get_state(self) -> dict[str, Any]:
+    def get_env_state(self) -> dict[str, Any]:
         """The game's variables, the sticky last action and the random stream, as checkpoint-safe values."""
         name, key, pos, has_gauss, cached = self.game.random.get_state()
         game_vars = {k: v for k, v in vars(self.game.env).items() if k != "random"}
@@ -150,8 +150,8 @@ class MinAtarEnv(gym.Env):
             "seeded": self._seeded,
         }
 
-    def set_state(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`get_state` gave (of the same game)."""
+    def set_env_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_env_state` gave (of the same game)."""
         if state["game"] != self.game.env_name:
             raise ValueError(f"state of MinAtar {state['game']!r}, this env is {self.game.env_name!r}")
         name, key, pos, has_gauss, cached = state["random"]
