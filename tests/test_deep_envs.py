@@ -440,6 +440,33 @@ def test_four_rooms_modes_follow_the_same_states_for_the_same_seed():
     assert runs["onehot"] == runs["index"] and runs["pixels"] == runs["index"]
 
 
+@pytest.mark.deep
+def test_four_rooms_pixels_vector_env_and_snapshots():
+    pytest.importorskip("torch")
+    from safevar.deep.envs import get_snapshots, make_vector_env, set_snapshots
+
+    def steps(envs, actions):
+        return [tuple(np.copy(x) for x in envs.step(a)[:4]) for a in actions]
+
+    kwargs = {"obs_mode": "pixels"}
+    options = {"discrete_actions": True, "agent": "Safe OC", "env_kwargs": kwargs, "max_episode_steps": 70}
+    envs = make_vector_env(ENV_ID, 3, **options)
+    assert envs.single_observation_space.shape == (3, 13, 13)
+    envs.reset(seed=[0, 1, 2])
+    rng = np.random.default_rng(0)
+    steps(envs, rng.integers(4, size=(30, 3)))
+    snaps = through_checkpoint(get_snapshots(envs))
+    assert {snap["kind"] for snap in snaps} == {"env_state"}
+    future = rng.integers(4, size=(200, 3))  # past the 70-step limit: episodes end and restart
+    expected = steps(envs, future)
+    resumed = make_vector_env(ENV_ID, 3, **options)
+    resumed.reset(seed=[7, 8, 9])
+    assert set_snapshots(resumed, snaps) == [True, True, True]
+    for a, b in zip(steps(resumed, future), expected, strict=True):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert any(e[3].any() for e in expected), "the check should cross an episode end"
+
+
 def test_a_policy_on_pixels_is_evaluated_exactly():
     # A policy computed from the images, a linear softmax over the flattened pixels whose weights on the agent
     # channel prefer the optimal action of each cell, is a tabular policy through observations_of_states, and

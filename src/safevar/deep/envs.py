@@ -5,10 +5,10 @@ belong to trial k and are seeded ``seed_k + i`` (:func:`trial_seeds`), as a sing
 
 A snapshot (:class:`Snapshot`) holds the state of one env: MuJoCo environments (qpos, qvel, act, ctrl, warm start,
 time), environments whose unwrapped ``state`` attribute is an array (classic control), environments that give their
-own state through ``get_env_state()`` / ``set_env_state(state)`` (safevar's MinAtar games) and ALE games made by
-:func:`make_env` (the emulator's state with its random stream, the max-pooling buffers of ``AtariPreprocessing``
-and the ``FrameStackObservation`` queue) are restored exactly, with their random generator and time-limit counter;
-any other environment cannot be restored and restarts.
+own state through ``get_env_state()`` / ``set_env_state(state)`` (safevar's MinAtar games and Four Rooms) and ALE
+games made by :func:`make_env` (the emulator's state with its random stream, the sticky-action wrapper, the
+max-pooling buffers of ``AtariPreprocessing`` and the ``FrameStackObservation`` queue) are restored exactly, with
+their random generator and time-limit counter; any other environment cannot be restored and restarts.
 
 :func:`make_env` turns an ``ALE/<Game>-v5`` id into the usual Atari pipeline (:data:`ATARI`): the emulator at
 ``frameskip=1``, v5's sticky actions (0.25 on every emulator frame; done by Gymnasium's ``StickyAction``, since
@@ -149,9 +149,10 @@ def is_ale_id(env_id: str) -> bool:
     return env_id.startswith("ALE/")
 
 
-def make_env(env_id: str, max_episode_steps: int = 0) -> gym.Env:
-    """``gym.make(env_id)`` wrapped in :class:`Snapshot`; an ALE id gets the Atari pipeline (:data:`ATARI`)."""
-    kwargs: dict[str, Any] = {"disable_env_checker": True}
+def make_env(env_id: str, max_episode_steps: int = 0, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+    """``gym.make(env_id, **env_kwargs)`` wrapped in :class:`Snapshot`; an ALE id gets the Atari pipeline
+    (:data:`ATARI`)."""
+    kwargs: dict[str, Any] = {"disable_env_checker": True, **(env_kwargs or {})}
     if is_ale_id(env_id):
         return Snapshot(_make_atari(env_id, max_episode_steps, kwargs))
     if max_episode_steps:
@@ -179,8 +180,10 @@ def _make_atari(env_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> 
     return env
 
 
-def _env_factory(env_id: str, max_episode_steps: int) -> Callable[[], gym.Env]:
-    return lambda: make_env(env_id, max_episode_steps)
+def _env_factory(
+    env_id: str, max_episode_steps: int, env_kwargs: dict[str, Any] | None = None
+) -> Callable[[], gym.Env]:
+    return lambda: make_env(env_id, max_episode_steps, env_kwargs)
 
 
 def make_vector_env(
@@ -191,10 +194,12 @@ def make_vector_env(
     async_envs: bool = False,
     agent: str = "Safe PPO",
     discrete_actions: bool = False,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> gym.vector.VectorEnv:
-    """``num_envs`` copies of ``env_id`` (same-step autoreset); a non-Box observation space is an error, and so is
-    a non-Box action space unless ``discrete_actions`` (then a ``Discrete`` one is accepted too)."""
-    fns = [_env_factory(env_id, max_episode_steps) for _ in range(num_envs)]
+    """``num_envs`` copies of ``env_id`` made with ``env_kwargs`` (same-step autoreset); a non-Box observation space
+    is an error, and so is a non-Box action space unless ``discrete_actions`` (then a ``Discrete`` one is accepted
+    too)."""
+    fns = [_env_factory(env_id, max_episode_steps, env_kwargs) for _ in range(num_envs)]
     cls = gym.vector.AsyncVectorEnv if async_envs else gym.vector.SyncVectorEnv
     try:
         envs = cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)

@@ -390,6 +390,16 @@ class FourRoomsEnv(gym.Env):
         """The state an observation shows (:func:`state_of_observation`)."""
         return state_of_observation(self.model, obs, self.obs_mode)
 
+    def get_env_state(self) -> dict:
+        """The agent's cell and last action (with the random generator, which :class:`safevar.deep.envs.Snapshot`
+        saves itself, all there is to an episode in progress)."""
+        return {"s": int(self.s), "last_action": self.last_action}
+
+    def set_env_state(self, state: dict) -> None:
+        if not 0 <= int(state["s"]) < self.model.n_states:
+            raise ValueError(f"state {state['s']} outside 0..{self.model.n_states - 1}")
+        self.s, self.last_action = int(state["s"]), state["last_action"]
+
     # -- rendering (numpy only, no pygame) -------------------------------------------------------------------
     def render(self):
         if self.render_mode is None:
