@@ -28,8 +28,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-# The Atari pipeline of make_env for ALE ids (Machado et al. 2018's settings but the life-loss signal, as CleanRL's
-# and SB3's): AtariPreprocessing's arguments and the frame-stack depth.
+# The Atari pipeline of make_env for ALE ids: Mnih et al. 2015's frame skip, no-op starts, grey 84 x 84 frames and
+# frame stack, with Machado et al. 2018's sticky actions and no end of episode at a lost life (CleanRL's and SB3's
+# Atari wrappers end episodes there for training; here an episode is the game).
 ATARI = {
     "preprocessing": {
         "noop_max": 30,
@@ -126,9 +127,9 @@ class Snapshot(gym.Wrapper):
         base.ale.restoreState(ALEState(snap["ale"].numpy().tobytes()))
         sticky = self._wrapper(gym.wrappers.StickyAction)
         if sticky is not None:
-            sticky.last_action, sticky.is_sticky_actions, sticky.num_repeats, sticky.repeats_taken = snap[
-                "sticky"
-            ]
+            last, is_sticky, repeats, taken = snap["sticky"]
+            sticky.last_action, sticky.is_sticky_actions = last, is_sticky
+            sticky.num_repeats, sticky.repeats_taken = repeats, taken
         prep = self._wrapper(gym.wrappers.AtariPreprocessing)
         if prep is not None:
             for buffer, saved in zip(prep.obs_buffer, snap["obs_buffer"], strict=True):
@@ -171,8 +172,9 @@ def _make_atari(env_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> 
     # actions are Gymnasium's StickyAction on every emulator frame instead of the emulator's own, because the
     # emulator's cloned state leaves out the previous action that its sticky rule repeats (a restored game then
     # diverged in 2 of 16 measured cases); the wrapper's state and random stream go into the snapshot.
+    sticky = float(kwargs.pop("repeat_action_probability", ATARI["sticky_actions"]))
     env = gym.make(env_id, frameskip=1, obs_type="grayscale", repeat_action_probability=0.0, **kwargs)
-    env = gym.wrappers.StickyAction(env, ATARI["sticky_actions"])
+    env = gym.wrappers.StickyAction(env, sticky)
     env = gym.wrappers.AtariPreprocessing(env, **ATARI["preprocessing"])
     env = gym.wrappers.FrameStackObservation(env, ATARI["frame_stack"])
     if max_episode_steps:  # in agent steps, outside the frame skip
