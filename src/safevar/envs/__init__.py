@@ -1,16 +1,30 @@
-"""Environments: the paper's Four Rooms with a frozen hallway, and exact tabular models of finite MDPs."""
+"""Environments: the paper's Four Rooms with a frozen hallway (index, one-hot or pixel observations), its continuous
+version FrozenPointMass, exact tabular models of finite MDPs, and the MinAtar games as Gymnasium environments."""
 
-from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, FourRoomsEnv, build_model, parse_layout
+from safevar.envs.four_rooms import (
+    FOUR_ROOMS_FROZEN,
+    OBS_MODES,
+    FourRoomsEnv,
+    build_model,
+    observations_of_states,
+    parse_layout,
+    state_of_observation,
+)
 from safevar.envs.frozen_point_mass import FrozenPointMassEnv
+from safevar.envs.minatar import GAMES as MINATAR_GAMES
+from safevar.envs.minatar import MAX_EPISODE_STEPS as MINATAR_MAX_EPISODE_STEPS
+from safevar.envs.minatar import MinAtarEnv
 from safevar.envs.model import SparseModel, TabularModel, from_toy_text, make_model
 
 ENV_ID = "safevar/FourRooms-v0"
 POINT_MASS_ENV_ID = "safevar/FrozenPointMass-v0"
+MINATAR_IDS = {f"safevar/MinAtar-{name}-v1": game for name, game in MINATAR_GAMES.items()}
 
 
 def register_envs() -> None:
-    """Register ``safevar/FourRooms-v0`` and ``safevar/FrozenPointMass-v0`` with Gymnasium (idempotent; runs on
-    ``import safevar``)."""
+    """Register ``safevar/FourRooms-v0``, ``safevar/FrozenPointMass-v0`` and ``safevar/MinAtar-<Game>-v1`` with
+    Gymnasium (idempotent; runs on ``import safevar``; the MinAtar ids need the ``minatar`` package only when
+    made)."""
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
@@ -21,6 +35,14 @@ def register_envs() -> None:
             entry_point="safevar.envs.frozen_point_mass:FrozenPointMassEnv",
             max_episode_steps=100,
         )
+    for env_id, game in MINATAR_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="safevar.envs.minatar:MinAtarEnv",
+                kwargs={"game": game},
+                max_episode_steps=MINATAR_MAX_EPISODE_STEPS,
+            )
 
 
 __all__ = [
@@ -28,12 +50,17 @@ __all__ = [
     "FOUR_ROOMS_FROZEN",
     "FourRoomsEnv",
     "FrozenPointMassEnv",
+    "MINATAR_IDS",
+    "MinAtarEnv",
+    "OBS_MODES",
     "POINT_MASS_ENV_ID",
     "SparseModel",
     "TabularModel",
     "build_model",
     "from_toy_text",
     "make_model",
+    "observations_of_states",
     "parse_layout",
     "register_envs",
+    "state_of_observation",
 ]
