@@ -146,11 +146,18 @@ def _bytes_tensor(data: bytes) -> torch.Tensor:
     return torch.frombuffer(bytearray(data), dtype=torch.uint8).clone()
 
 
-def is_ale_id(env_id: str) -> bool:
-    return env_id.startswith("ALE/")
+def is_ale_id(env_id: str | gym.envs.registration.EnvSpec) -> bool:
+    """Whether ``env_id`` (an id, or a spec such as :func:`safevar.deep.wrappers.with_action_noise` gives) is an
+    ALE game."""
+    name = env_id if isinstance(env_id, str) else env_id.id
+    return name.startswith("ALE/")
 
 
-def make_env(env_id: str, max_episode_steps: int = 0, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+def make_env(
+    env_id: str | gym.envs.registration.EnvSpec,
+    max_episode_steps: int = 0,
+    env_kwargs: dict[str, Any] | None = None,
+) -> gym.Env:
     """``gym.make(env_id, **env_kwargs)`` wrapped in :class:`Snapshot`; an ALE id gets the Atari pipeline
     (:data:`ATARI`)."""
     kwargs: dict[str, Any] = {"disable_env_checker": True, **(env_kwargs or {})}
