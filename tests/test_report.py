@@ -146,7 +146,8 @@ def test_one_trial_reports_na_and_reproduce_all_and_safe_ppo_directories_are_rea
     oc_part = text[text.index("## oc") : text.index("## ppo")]
     assert "n/a (one trial)" not in oc_part and "Brown-Forsythe" in oc_part  # two trials: the statistics
     pngs = sorted(p.name for p in (out / "report").glob("*.png"))
-    assert len(pngs) == 9 and "00-fig1-intervals.png" in pngs and "02-ppo-curves.png" in pngs
+    assert len(pngs) == 10 and "00-fig1-intervals.png" in pngs and "02-ppo-curves.png" in pngs
+    assert "tradeoff.png" in pngs  # oc's two trials have test rollouts
 
 
 def test_a_directory_that_holds_no_run_is_a_one_line_error(tmp_path, capsys):
@@ -163,3 +164,26 @@ def test_a_directory_that_holds_no_run_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "is not the config of a safe-ac run" in err, err
     assert sorted(p.name for p in broken.iterdir()) == ["config.json", "returns.npz"]  # nothing written
+
+
+def test_the_risk_table_and_the_trade_off_figure_hold_the_rollouts_statistics(tmp_path, capsys):
+    """Where final policies have test rollouts: a risk table whose figures are stats.risk_return's, and a
+    trade-off figure; --mv-lambda adds J, a negative one is a one-line error."""
+    (experiment,) = sweep.parse(TABULAR).experiments
+    out = tmp_path / "swept"
+    sweep.run_here(experiment, out, out / "jobs", progress=False)
+    (section,) = report.load_experiments(out)
+    capsys.readouterr()
+    assert main(["report", str(out), "--reps", "200", "--mv-lambda", "0.01"]) == 0
+    text = (out / "report.md").read_text()
+    assert "Risk and return of the final policies (5 test episodes per trial" in text
+    assert "J = mean - 0.01 var" in text and "## Risk against return" in text
+    assert (out / "report" / "tradeoff.png").stat().st_size > 1000
+    point, data = section.points[1]
+    expected = report.stats.risk_return(data.rollouts, 0.01, reps=200)
+    row = next(line for line in text.splitlines() if line.startswith(f"| {report.label(point.values)} | 3 |")
+               and "J" not in line and line.count("[") >= 6)  # fmt: skip
+    assert expected.mean.text(1) in row and expected.mean_variance.text(1) in row
+    assert expected.sharpe.text(2) in row
+    assert main(["report", str(out), "--mv-lambda", "-1"]) == 2
+    assert "--mv-lambda must be >= 0" in capsys.readouterr().err

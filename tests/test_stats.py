@@ -102,3 +102,30 @@ def test_the_std_interval_is_recentred_on_the_estimate_and_covers_the_truth():
         interval = stats.std_interval(sample, reps=400, seed=k)
         covered += interval.low <= 3.0 <= interval.high
     assert covered >= 170, covered  # >= 85%; the percentile bootstrap of a std under-covers at n = 20
+
+
+def test_risk_return_figures_are_the_per_trial_closed_forms_averaged():
+    """Trial i's test returns are mu_i +- s_i (half each): mean mu_i, std s_i * sqrt(n/(n-1)), CVaR(10%) mu_i - s_i."""
+    mus, ss, n = np.array([10.0, 20.0, 30.0, 40.0]), np.array([1.0, 2.0, 5.0, 3.0]), 20
+    signs = np.tile([1.0, -1.0], n // 2)
+    returns = mus[:, None] + ss[:, None] * signs[None, :]
+    std = ss * np.sqrt(n / (n - 1))
+    rr = stats.risk_return(returns, mv_lambda=0.5, alpha=0.1, reps=500)
+    assert rr.mean.value == pytest.approx(mus.mean())
+    assert rr.within_std.value == pytest.approx(std.mean())
+    assert rr.cvar.value == pytest.approx((mus - ss).mean())
+    assert rr.sharpe.value == pytest.approx((mus / std).mean())
+    assert rr.mean_variance.value == pytest.approx((mus - 0.5 * std**2).mean())
+    assert rr.across_std.value == pytest.approx(np.std(mus, ddof=1))
+    for est in (rr.mean, rr.within_std, rr.cvar, rr.sharpe, rr.mean_variance, rr.across_std):
+        assert est.low <= est.value <= est.high and est.low < est.high
+    assert stats.risk_return(returns).mean_variance is None
+
+
+def test_risk_return_refuses_bad_input():
+    with pytest.raises(ValueError, match="trials >= 2"):
+        stats.risk_return(np.zeros((1, 10)))
+    with pytest.raises(ValueError, match="mv_lambda"):
+        stats.risk_return(np.ones((3, 10)), mv_lambda=-1.0)
+    constant = stats.risk_return(np.ones((3, 10)) * np.arange(3)[:, None])
+    assert np.isnan(constant.sharpe.value)  # no spread within a policy: no Sharpe ratio

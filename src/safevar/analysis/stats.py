@@ -304,3 +304,62 @@ def describe_p(p: float) -> str:
     if not math.isfinite(p):
         return "p = n/a"
     return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskReturn:
+    """Risk and return of the final policies of a point, from ``returns[trials, episodes]`` of test rollouts.
+
+    Each is a per-trial figure averaged over the trials, with a bias-corrected bootstrap interval over trials:
+    ``mean`` (the test return), ``within_std`` (its std within a policy, ddof 1), ``cvar`` (CVaR at ``alpha``),
+    ``mean_variance`` (``J = mean - mv_lambda * var``, var the within-policy variance; None without a lambda) and
+    ``sharpe`` (``mean / within_std``, no risk-free rate); ``across_std`` is the std across trials of the trials'
+    mean test returns (:func:`std_interval`)."""
+
+    mean: Estimate
+    within_std: Estimate
+    cvar: Estimate
+    sharpe: Estimate
+    across_std: Estimate
+    mean_variance: Estimate | None
+    mv_lambda: float | None
+    alpha: float
+
+
+def risk_return(
+    returns: ArrayLike,
+    mv_lambda: float | None = None,
+    alpha: float = 0.1,
+    *,
+    reps: int = REPS,
+    confidence: float = CONFIDENCE,
+    seed: int = 0,
+) -> RiskReturn:
+    """:class:`RiskReturn` of ``returns[trials >= 2, episodes >= 2]``."""
+    returns = np.asarray(returns, dtype=float)
+    if returns.ndim != 2 or returns.shape[0] < 2 or returns.shape[1] < 2:
+        raise ValueError(f"returns must be [trials >= 2, episodes >= 2], got {returns.shape}")
+    if mv_lambda is not None and not (math.isfinite(mv_lambda) and mv_lambda >= 0):
+        raise ValueError(f"mv_lambda must be a finite number >= 0, got {mv_lambda}")
+    means = returns.mean(axis=1)
+    stds = returns.std(axis=1, ddof=DDOF)
+    spread_out = bool((stds > 0).all())  # a trial with one return repeated has no Sharpe ratio
+    sharpe = means / np.where(stds > 0, stds, 1.0)
+    per_cvar = np.array([cvar(r, alpha) for r in returns])
+
+    def average(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return x.mean(axis=(-2, -1))
+
+    def estimate(per_trial: NDArray[np.float64]) -> Estimate:
+        return bootstrap(per_trial, average, reps=reps, confidence=confidence, seed=seed)
+
+    return RiskReturn(
+        mean=estimate(means),
+        within_std=estimate(stds),
+        cvar=estimate(per_cvar),
+        sharpe=estimate(sharpe) if spread_out else Estimate(math.nan, math.nan, math.nan),
+        across_std=std_interval(means, reps=reps, confidence=confidence, seed=seed),
+        mean_variance=None if mv_lambda is None else estimate(means - mv_lambda * stds**2),
+        mv_lambda=mv_lambda,
+        alpha=alpha,
+    )

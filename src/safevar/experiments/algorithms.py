@@ -79,6 +79,8 @@ class ReportData:
         np.ndarray
     )  # [trials, K]: the values whose across-trial std is the variance statistic (paper's bands)
     rollouts: np.ndarray | None = None  # [trials, episodes]: returns of each final policy's test rollouts
+    # further per-trial figures of the final policies (name -> [trials]), e.g. FrozenPointMass's frozen share
+    per_trial: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)

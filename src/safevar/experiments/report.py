@@ -6,8 +6,11 @@ A ``DIR`` is a sweep directory (every experiment in it), a ``safevar train safe-
 stratified bootstrap 95% intervals, the across-trial std with its interval, and the within-policy std and CVaR of
 the test rollouts where the algorithm has them; then each point with psi > 0 against the point with psi = 0 and
 the same other values: the ratio of the stds, a Brown-Forsythe test of 'psi lowers the spread' and the
-probability of improvement. Figures (PNG, in ``OUT/report/``): interval estimates per point, learning curves with
-bootstrap bands, performance profiles. The statistics are :mod:`safevar.analysis.stats`'s. A point with one trial
+probability of improvement. Where the final policies have test rollouts (Safe PPO on FrozenPointMass), a risk
+table per experiment (test mean, within-policy std, CVaR, across-trial std, Sharpe ratio, with ``--mv-lambda L``
+the mean-variance objective J, and the algorithm's per-trial figures such as the frozen share), each with its
+bootstrap interval, and ``tradeoff.png``, every experiment's (std, mean) points as a curve. Figures (PNG, in
+``OUT/report/``): interval estimates per point, learning curves with bootstrap bands, performance profiles. The statistics are :mod:`safevar.analysis.stats`'s. A point with one trial
 has its value but no interval, spread or test: those read "n/a (one trial)".
 """
 
@@ -35,6 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="where report.md and report/ go (default: the first DIR)")
     parser.add_argument(
         "--reps", type=int, default=stats.REPS, help=f"bootstrap resamples (default {stats.REPS})"
+    )
+    parser.add_argument(
+        "--mv-lambda",
+        type=float,
+        help="also give J = mean - L * var of the test returns (raw return units) in the risk table",
     )
 
 
@@ -184,13 +192,14 @@ def _cell(estimate: stats.Estimate | None, trials: int, digits: int = 2) -> str:
     return estimate.text(digits)
 
 
-def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS) -> Path:
+def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS, mv_lambda: float | None = None) -> Path:
     """Write ``out/report.md`` and ``out/report/*.png``; return the path of report.md."""
     sections = [e for d in dirs for e in load_experiments(d)]
     figures = out / "report"
     lines = ["# Report", "", f"Runs: {', '.join(str(d) for d in dirs)}. Intervals are 95% percentile bootstrap "
              f"intervals over trials ({reps} resamples, seeded); stds are sample stds (ddof = 1) across trials. "
              f"A point with one trial has no across-trial statistics: they read {ONE_TRIAL}.", ""]  # fmt: skip
+    tradeoff: list[tuple[Section, dict[str, dict[str, Any]]]] = []
     for number, section in enumerate(sections):
         points = section.points
         first = points[0][1]
@@ -228,10 +237,101 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS) -> Path:
         _draw(points, estimates, section, figures, stem, reps)
         lines += [f"![intervals](report/{stem}-intervals.png)", f"![curves](report/{stem}-curves.png)",
                   f"![profiles](report/{stem}-profiles.png)", ""]  # fmt: skip
+        risks = risk_estimates(points, mv_lambda, reps)
+        if risks:
+            lines += risk_table(points, risks, mv_lambda)
+            tradeoff.append((section, risks))
+    if tradeoff:
+        draw_tradeoff(tradeoff, figures / "tradeoff.png")
+        lines += ["## Risk against return", "",
+                  "Each point's final policies: mean test return against its within-policy std, 95% bootstrap "
+                  "intervals over trials on both axes; one line per experiment.", "",
+                  "![trade-off](report/tradeoff.png)", ""]  # fmt: skip
     path = out / "report.md"
     with atomic_open(path, "w", encoding="utf-8") as handle:
         handle.write("\n".join(lines))
     return path
+
+
+def risk_estimates(
+    points: list[tuple[Point, ReportData]], mv_lambda: float | None, reps: int
+) -> dict[str, dict[str, Any]]:
+    """Per point label with test rollouts of at least 2 trials: ``risk`` (:class:`stats.RiskReturn`) and its
+    per-trial figures' means with intervals (``per_trial``); empty when no point has them."""
+    out = {}
+    for point, data in points:
+        rollouts = data.rollouts
+        if rollouts is None or rollouts.ndim != 2 or rollouts.shape[0] < 2 or rollouts.shape[1] < 2:
+            continue
+        extra = {
+            name: stats.bootstrap(values, lambda x: x.mean(axis=(-2, -1)), reps=reps)
+            for name, values in data.per_trial.items()
+        }
+        out[label(point.values)] = {
+            "risk": stats.risk_return(rollouts, mv_lambda, CVAR_ALPHA, reps=reps),
+            "per_trial": extra,
+            "trials": int(rollouts.shape[0]),
+            "episodes": int(rollouts.shape[1]),
+        }
+    return out
+
+
+def risk_table(
+    points: list[tuple[Point, ReportData]], risks: dict[str, dict[str, Any]], mv_lambda: float | None
+) -> list[str]:
+    """The markdown lines of a section's risk table (test rollouts of each final policy)."""
+    first = next(iter(risks.values()))
+    extras = list(first["per_trial"])
+    columns = ["point", "trials", "test mean", "within-policy std", "CVaR 10%", "across-trial std of the means",
+               "Sharpe (mean / std)"]  # fmt: skip
+    if mv_lambda is not None:
+        columns.append(f"J = mean - {mv_lambda:g} var")
+    columns += extras
+    lines = [f"Risk and return of the final policies ({first['episodes']} test episodes per trial; each figure "
+             "per trial, averaged over trials, with a 95% bootstrap interval over trials):", "",
+             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]  # fmt: skip
+    for point, _ in points:
+        name = label(point.values)
+        if name not in risks:
+            continue
+        rr = risks[name]["risk"]
+        cells = [name, str(risks[name]["trials"]), rr.mean.text(1), rr.within_std.text(1), rr.cvar.text(1),
+                 rr.across_std.text(1), rr.sharpe.text(2)]  # fmt: skip
+        if rr.mean_variance is not None:
+            cells.append(rr.mean_variance.text(1))
+        cells += [risks[name]["per_trial"][e].text(3) for e in extras]
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], path: Path) -> None:
+    """``tradeoff.png``: mean test return against within-policy std per point, a line per experiment."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safevar.analysis.plots import colour
+
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    for i, (section, risks) in enumerate(sections):
+        xs, ys = [], []
+        for name, entry in risks.items():
+            rr = entry["risk"]
+            x, y = rr.within_std, rr.mean
+            ax.errorbar([x.value], [y.value], xerr=[[x.value - x.low], [x.high - x.value]],
+                        yerr=[[y.value - y.low], [y.high - y.value]], fmt="o", color=colour(i), capsize=3)  # fmt: skip
+            ax.annotate(name, (x.value, y.value), textcoords="offset points", xytext=(5, 4), fontsize=7)
+            xs.append(x.value)
+            ys.append(y.value)
+        ax.plot(xs, ys, color=colour(i), alpha=0.6, label=f"{section.name} ({section.algorithm})")
+    envs = ", ".join(sorted({section.env for section, _ in sections}))
+    ax.set_title(f"Risk against return on {envs}: final policies' test rollouts")
+    ax.set_xlabel("within-policy std of the test return (lower is safer)")
+    ax.set_ylabel("mean test return")
+    ax.legend(fontsize="small", title="95% bootstrap intervals over trials")
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
 
 
 def _draw(points: list, estimates: dict, section: Section, figures: Path, stem: str, reps: int) -> None:
@@ -307,6 +407,8 @@ def run(args: argparse.Namespace) -> int:
     if args.reps < 100:
         raise ValueError(f"--reps must be >= 100, got {args.reps}")
     out = args.out if args.out is not None else args.dirs[0]
-    path = write_report(list(args.dirs), out, reps=args.reps)
+    if args.mv_lambda is not None and not args.mv_lambda >= 0:
+        raise ValueError(f"--mv-lambda must be >= 0, got {args.mv_lambda}")
+    path = write_report(list(args.dirs), out, reps=args.reps, mv_lambda=args.mv_lambda)
     print(f"wrote {path} and {out / 'report'}/")
     return 0

@@ -261,10 +261,18 @@ def _label(values: dict[str, Any]) -> str:
 
 
 def report_data(point: Point) -> ReportData:
-    """The score per iteration; final: each trial's final score (mean return of its last 100 episodes)."""
+    """The score per iteration; final: each trial's final score (mean return of its last 100 episodes); on
+    FrozenPointMass also the test rollouts' returns and each trial's share of test steps in the frozen region."""
     steps, scores, finals = _merge(point)
+    rollouts, per_trial = None, {}
+    if "test_returns" in point.arrays[0]:
+        rollouts = np.concatenate([a["test_returns"] for a in point.arrays])
+        per_trial["frozen share of test steps"] = np.concatenate(
+            [a["test_frozen_fraction"] for a in point.arrays]
+        )
     return ReportData(curves=scores, final=finals, x=steps, x_label="environment steps",
-                      y_label="score (mean return of the last 100 episodes)", spread=finals[:, None])  # fmt: skip
+                      y_label="score (mean return of the last 100 episodes)", spread=finals[:, None],
+                      rollouts=rollouts, per_trial=per_trial)  # fmt: skip
 
 
 _CHECKED_ENVS: set[str] = set()
