@@ -1,0 +1,1354 @@
+"""Deep Safe Option-Critic: the paper's Safe OC (eqs. 4-7) with neural networks and a PPO-style intra-option update.
+
+The module reads top to bottom: config, networks, the option maths (advantages, termination and option-policy
+targets), the training loop (rollout, critics, update), evaluation. ``train(Config(...)) -> Result`` trains one
+trial; ``train_batch([configs]) -> [Result]`` trains K trials (configs differing only in ``psi`` and ``seed``) in one
+process with a leading trial axis on every network, exactly as :mod:`safevar.deep.safe_ppo` does, and with the same
+shared parts (:mod:`.networks`, :mod:`.normalise`, :mod:`.envs`, :mod:`.checkpoint`, :mod:`.batch`). The command
+line is :mod:`safevar.experiments.deep_safe_oc_run` (``safevar train deep-safe-oc``).
+
+The agent
+---------
+``W = options`` options. One torso (``torso``: ``"mlp"``, two tanh layers) carries the option heads:
+
+* intra-option policies ``pi_w(a | s)``: for a Box action space a Gaussian per option (state-dependent mean, a
+  state-independent log-std per option, as Safe PPO's policy); for a Discrete one a softmax per option;
+* terminations ``beta(s, w) = sigmoid(.)``, the head reading the torso's features *detached*, so that
+  ``termination_learning_rate`` is the terminations' only step size and they never move the policies' features;
+* the policy over options ``mu(w | s) = softmax(.)`` (eq. 7's ``mu_kappa``).
+
+The critics are option-value heads ``Q(s, w)`` and ``sigma(s, w) = softplus(.) >= 0``. With ``shared_torso`` (off by
+default) they sit on the same torso as everything else (A2OC's one network); by default each has its own torso of
+the same kind, as Safe PPO's critics: the variance critic then never moves the others, so ``psi = 0`` learns as the
+risk-neutral agent whatever sigma does. Parameters form three buffers with their own Adam moments, gradient clip and
+learning rate: the policies and ``Q`` (``learning_rate``, clipped together as PPO clips actor and critic), the
+terminations (``termination_learning_rate``), sigma (``sigma_learning_rate``).
+
+Acting. When an episode starts (reset, or after the end of the last one) the env's option is drawn from
+``mu(. | s_0)``; at every later state ``s_t`` the running option ``w_{t-1}`` terminates with probability
+``beta(s_t, w_{t-1})`` and, if it does, ``w_t ~ mu(. | s_t)`` (it may draw the same option again); then
+``a_t ~ pi_{w_t}(. | s_t)``. Truncation is not termination: a time limit ends the episode (the next one draws a new
+option) but its last step bootstraps from the final observation.
+
+Critics (the option chain, eq. 4). With ``U(s', w) = (1 - beta(s', w)) Q(s', w) + beta(s', w) V(s')`` and
+``V(s) = sum_w mu(w | s) Q(s, w)``, the TD error of a step is ``delta_t = r_t + gamma U(s_{t+1}, w_t) - Q(s_t, w_t)``
+(0 bootstrap after a terminal state; the final observation's ``U`` after a truncation): intra-option Q-learning's
+target, as the tabular agent's default ``variance_td="critic"``. ``A_Q`` is GAE(``gae_lambda``) over these errors and
+``Q`` regresses on ``A_Q + Q(s_t, w_t)``. The variance critic's reward is ``delta_t^2``, its discount
+``gamma_bar = (gamma * variance_lambda)^2`` and its bootstrap ``U_sigma(s', w) = (1 - beta) sigma(s', w) + beta
+sigma_V(s')`` with ``sigma_V(s) = sum_w mu(w | s) sigma(s, w)``; ``A_sigma`` is GAE over its TD errors and sigma
+regresses on ``A_sigma + sigma(s_t, w_t)``.
+
+What ``sigma`` and ``sigma_V`` leave out. Because ``delta_t`` bootstraps from the expectation ``U`` over the next
+option rather than the option actually drawn, the fixed point of ``sigma(s, w)`` (for exact ``Q``, ``gamma_bar =
+gamma^2``) is the variance of the return from ``(s, w)`` *without* the spread that the agent's own option switches
+add: at each later step it drops ``gamma^2 Var_{w'}[Q(s', w') | s', w]`` (``w' = w`` with probability ``1 - beta``,
+``w' ~ mu`` otherwise). It keeps the reward noise, the transitions and the intra-option action choice. And
+``sigma_V(s) = sum_w mu(w | s) sigma(s, w)`` is the mean over options of these variances: it leaves out the spread of
+the option choice at ``s`` itself, ``sum_w mu(w | s) (Q(s, w) - V(s))^2``, so it is not ``Var[G | s]`` (the law of
+total variance adds that term). With one option (or ``beta = 0``) nothing is left out. ``tests/test_deep_safe_oc.py``
+holds the critics to this fixed point, computed by a linear solve on the tabular option model.
+
+Updates (in one backward pass per minibatch, every trial on its own rows):
+
+* intra-option (eq. 5): PPO's clipped surrogate on ``log pi_{w_t}(a_t | s_t)`` with the penalised advantage
+  ``A_Q - psi_{w_t} A_sigma``, normalised per minibatch after the penalty (``norm_adv``), plus the entropy of the
+  running option's policy (``ent_coef``);
+* terminations (eq. 6): at every state ``s_t`` that the option ``w = w_{t-1}`` entered (not at episode starts),
+  the loss ``beta(s_t, w) (A_Q(s_t, w) - psi_w A_sigma(s_t, w) + deliberation_cost)``, with ``A_Q = Q(s, w) - V(s)``
+  and ``A_sigma = sigma(s, w) - sigma_V(s)`` from the rollout's critics: its gradient is eq. 6's ``-grad beta (A_Q -
+  psi A_sigma)``; the deliberation cost (Harb et al. 2018) is a margin in this gradient only (rewards are not
+  charged);
+* policy over options (eq. 7): the loss ``-c(s_t) sum_w' mu(w' | s_t) (X(s_t, w') - sum_v mu_old(v | s_t) X(s_t,
+  v))`` with ``X = Q - psi_w' sigma`` (the all-options form; the baseline does not change the gradient),
+  ``c = beta(s_t, w_{t-1})`` where the running option may terminate and ``c = 1`` at an episode start (where mu is
+  always consulted); with ``norm_adv`` the advantages ``X - baseline`` are divided by their per-minibatch std;
+  plus ``option_ent_coef`` times the entropy of ``mu``;
+* critics: ``Q`` as PPO's value loss (clipped with ``clip_vloss``), sigma a plain squared error.
+
+``psi`` is one number or one value per option (``psi_w``, the paper's future work): ``psi_w`` weighs sigma
+wherever option ``w``'s own value enters (its intra-option advantage, its termination, its ``X`` in eq. 7).
+
+One option that never terminates is PPO: with ``W = 1``, ``mu = 1``, ``U(s', w) = Q(s', w)``, ``A_Q`` is GAE on
+``V = Q``, the termination and option-policy losses are 0 with zero gradient, and the update is PPO's clipped
+update (checked against an independently written PPO objective in the tests).
+
+Normalisation, reproducibility, resume: as Safe PPO (see :mod:`safevar.deep.safe_ppo`): running observation and
+return statistics per trial (psi is in normalised-reward units by default), per-trial random generators (network
+init from ``torch.Generator().manual_seed(seed)``; actions, terminations and option draws from one
+``numpy.random.SeedSequence(seed)`` stream, minibatch order from another), per-trial envs seeded ``seed + i``; trial
+k of a batch gives the numbers of the same trial alone, bit for bit, with ``torch_threads=1``. Checkpoints hold
+every network, Adam moment, normaliser, random state, each env's running option and episode counters and the env
+snapshots, so ``resume=True`` finishes with the uninterrupted numbers (for environments whose state
+:mod:`.envs` can snapshot; others restart their episodes on resume).
+
+Diagnostics per iteration (``metrics.csv``, TensorBoard): each option's share of the steps (``usage_option_<w>``),
+the mean option duration (steps per option activation; an activation is an episode start or a fired termination),
+each option's mean termination probability at the states it entered (``beta_option_<w>``), the rate at which
+terminations fired, the entropy of mu. A warning is logged (logger ``safevar``, once per trial and kind) when one
+option takes over 95% of an iteration's steps or the mean termination probability is below 0.01 or above 0.99.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from safevar.config import arg, check, config_from_dict, config_to_dict
+from safevar.deep import batch
+from safevar.deep import checkpoint as ckpt_io
+from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
+from safevar.deep.envs import get_snapshots, make_env, set_snapshots, trial_seeds
+from safevar.deep.evaluation import episode_quotas
+from safevar.deep.networks import (
+    BatchedAdam,
+    BatchedLinear,
+    ParameterBuffer,
+    clip_grad_norm_per_trial,
+    orthogonal_init,
+    pad_rows,
+)
+from safevar.deep.normalise import RunningMeanStd, normalise_obs
+from safevar.maths import gae, gamma_bar, td_error, variance_td_target
+
+__all__ = [
+    "CHECKPOINT_NAME",
+    "SCORE_WINDOW",
+    "Config",
+    "Networks",
+    "Result",
+    "evaluate",
+    "load_checkpoint",
+    "make_torso",
+    "make_vector_env",
+    "metric_names",
+    "option_advantages",
+    "option_targets",
+    "policy_from_checkpoint",
+    "train",
+    "train_batch",
+]
+
+CHECKPOINT_FORMAT = "safevar.deep_safe_oc"
+CHECKPOINT_VERSION = 1
+SCORE_WINDOW = 100  # the score is the mean return of the last 100 training episodes
+TORSOS = ("mlp",)
+USAGE_WARNING = 0.95  # one option above this share of an iteration's steps is logged
+BETA_SATURATION = 0.01  # mean termination probability below this or above 1 minus it is logged
+
+log = logging.getLogger("safevar")
+
+
+# ----------------------------------------------------------------------------------------------------- config
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: str = arg(
+        "HalfCheetah-v5", "Gymnasium environment id: a Box observation space, a Box or Discrete action space"
+    )
+    torso: str = arg("mlp", "network torso under the heads: mlp (two tanh layers)")
+    total_steps: int = arg(1_000_000, "environment steps to train for, summed over the parallel envs")
+    options: int = arg(4, "number of options")
+    psi: float | tuple[float, ...] = arg(
+        0.0, "variance penalty psi >= 0: one number, or one value per option (psi_w weighs option w's sigma)"
+    )
+    seed: int = arg(
+        1, "seed of the network init, the action/termination/option draws, the minibatch order, the envs"
+    )
+    num_envs: int = arg(8, "parallel environments in the Gymnasium vector env")
+    num_steps: int = arg(256, "steps per env per rollout; the batch is num_envs * num_steps")
+    async_envs: bool = arg(False, "use gymnasium.vector.AsyncVectorEnv (one process per env) instead of Sync")
+    max_episode_steps: int = arg(0, "time limit per episode (a truncation); 0 keeps the environment's own")
+    learning_rate: float = arg(3e-4, "Adam learning rate of the intra-option policies, mu and Q")
+    termination_learning_rate: float = arg(1e-4, "Adam learning rate of the terminations; 0 freezes them")
+    sigma_learning_rate: float = arg(3e-4, "Adam learning rate of the variance critic")
+    anneal_lr: bool = arg(True, "anneal every learning rate linearly to 0 over the run")
+    gamma: float = arg(0.99, "discount factor")
+    gae_lambda: float = arg(0.95, "GAE lambda of both the Q and the variance GAE")
+    variance_lambda: float = arg(1.0, "the lambda inside gamma_bar = (gamma * variance_lambda)^2")
+    num_minibatches: int = arg(32, "minibatches per epoch")
+    update_epochs: int = arg(10, "epochs over each batch")
+    norm_adv: bool = arg(True, "normalise the penalised intra-option advantage (and mu's) per minibatch")
+    clip_coef: float = arg(0.2, "surrogate clipping coefficient")
+    clip_vloss: bool = arg(True, "clip the Q loss around the old values (as in CleanRL)")
+    ent_coef: float = arg(0.0, "entropy bonus of the running option's intra-option policy")
+    option_ent_coef: float = arg(0.01, "entropy bonus of the policy over options mu")
+    deliberation_cost: float = arg(
+        0.0, "deliberation cost >= 0: a margin in the termination gradient (eq. 6)"
+    )
+    initial_beta: float = arg(0.5, "termination probability at initialisation, in (0, 1)")
+    vf_coef: float = arg(0.5, "Q loss coefficient")
+    max_grad_norm: float = arg(
+        0.5, "gradient norm clipping, per parameter buffer (policies+Q, terminations, sigma)"
+    )
+    target_kl: float = arg(0.0, "stop the epochs early once the approximate KL exceeds it; 0 disables")
+    hidden_size: int = arg(64, "width of the torso's hidden layers")
+    shared_torso: bool = arg(False, "one torso under every head; false: Q and sigma have torsos of their own")
+    variance_critic: bool = arg(True, "train the variance critic (required when psi > 0)")
+    norm_obs: bool = arg(True, "normalise observations with running statistics (saved in the checkpoint)")
+    reward_scale: float = arg(1.0, "multiply every reward by this before any normalisation")
+    norm_reward: bool = arg(True, "scale rewards by the running std of the discounted return")
+    clip_obs: float = arg(10.0, "clip normalised observations to [-clip_obs, clip_obs]")
+    clip_reward: float = arg(10.0, "clip normalised rewards to [-clip_reward, clip_reward]")
+    torch_threads: int = arg(1, "torch.set_num_threads for this training process")
+    checkpoint_every: int = arg(10, "write the checkpoint every this many iterations (and at the end)")
+    tensorboard: bool = arg(True, "write TensorBoard event files in the run directory")
+
+    def __post_init__(self) -> None:
+        check(bool(self.env), "env must not be empty")
+        check(self.torso in TORSOS, f"torso must be one of {', '.join(TORSOS)}, got {self.torso!r}")
+        check(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
+        check(self.options >= 1, f"options must be >= 1, got {self.options}")
+        psi = self.psi if isinstance(self.psi, tuple) else (self.psi,)
+        check(
+            len(psi) in (1, self.options),
+            f"psi must be one number or one value per option ({self.options}), got {len(psi)} values",
+        )
+        check(
+            all(math.isfinite(p) and p >= 0 for p in psi), f"psi must be finite numbers >= 0, got {self.psi}"
+        )
+        check(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
+        check(self.num_steps >= 1, f"num_steps must be >= 1, got {self.num_steps}")
+        check(self.max_episode_steps >= 0, f"max_episode_steps must be >= 0, got {self.max_episode_steps}")
+        check(self.learning_rate > 0, f"learning_rate must be > 0, got {self.learning_rate}")
+        check(
+            self.termination_learning_rate >= 0,
+            f"termination_learning_rate must be >= 0, got {self.termination_learning_rate}",
+        )
+        check(
+            self.sigma_learning_rate > 0, f"sigma_learning_rate must be > 0, got {self.sigma_learning_rate}"
+        )
+        for name in ("gamma", "gae_lambda", "variance_lambda"):
+            value = getattr(self, name)
+            check(0 <= value <= 1, f"{name} must be in [0, 1], got {value}")
+        check(self.num_minibatches >= 1, f"num_minibatches must be >= 1, got {self.num_minibatches}")
+        check(
+            self.batch_size % self.num_minibatches == 0,
+            f"num_envs * num_steps ({self.batch_size}) must be divisible by num_minibatches ({self.num_minibatches})",
+        )
+        check(self.update_epochs >= 1, f"update_epochs must be >= 1, got {self.update_epochs}")
+        check(self.clip_coef > 0, f"clip_coef must be > 0, got {self.clip_coef}")
+        for name in ("ent_coef", "option_ent_coef", "deliberation_cost", "target_kl"):
+            check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
+        check(0 < self.initial_beta < 1, f"initial_beta must be in (0, 1), got {self.initial_beta}")
+        check(self.vf_coef > 0, f"vf_coef must be > 0, got {self.vf_coef}")
+        check(self.max_grad_norm > 0, f"max_grad_norm must be > 0, got {self.max_grad_norm}")
+        check(self.hidden_size >= 1, f"hidden_size must be >= 1, got {self.hidden_size}")
+        check(
+            self.variance_critic or not any(psi), "psi > 0 needs the variance critic (variance_critic=true)"
+        )
+        check(
+            self.reward_scale > 0 and math.isfinite(self.reward_scale),
+            f"reward_scale must be a finite number > 0, got {self.reward_scale}",
+        )
+        check(self.clip_obs > 0 and self.clip_reward > 0, "clip_obs and clip_reward must be > 0")
+        check(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
+        check(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+
+    @property
+    def psi_per_option(self) -> np.ndarray:
+        """``psi_w`` for every option, ``[W]``."""
+        psi = np.asarray(self.psi if isinstance(self.psi, tuple) else (self.psi,), float)
+        return np.broadcast_to(psi, (self.options,)).copy()
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.batch_size)
+
+
+def metric_names(options: int) -> tuple[str, ...]:
+    """The columns of ``metrics.csv`` for ``options`` options."""
+    return (
+        "iteration",
+        "global_step",
+        "episodic_return",  # mean raw return of the episodes that ended in this iteration (NaN if none)
+        "score",  # mean raw return of the last SCORE_WINDOW training episodes
+        "episodes",
+        "policy_loss",
+        "value_loss",
+        "variance_loss",
+        "termination_loss",
+        "option_policy_loss",
+        "entropy",  # of the running option's intra-option policy
+        "option_policy_entropy",  # of mu, averaged over the rollout's states
+        "approx_kl",
+        "clip_fraction",
+        "explained_variance_value",
+        "explained_variance_sigma",
+        "termination_rate",  # fraction of the states entered by a running option where it terminated
+        "mean_option_duration",  # steps per option activation (episode start or fired termination)
+        "learning_rate",
+        "steps_per_second",
+        *(f"usage_option_{w}" for w in range(options)),
+        *(f"beta_option_{w}" for w in range(options)),
+    )
+
+
+@dataclasses.dataclass
+class Result:
+    """What :func:`train` returns: metrics per iteration, every training episode, the final parameters."""
+
+    config: Config
+    metrics: dict[str, np.ndarray]
+    episode_returns: np.ndarray
+    episode_lengths: np.ndarray
+    episode_steps: np.ndarray  # global step at which each episode ended
+    parameters: dict[str, torch.Tensor]
+    run_dir: Path | None
+
+    @property
+    def final_score(self) -> float:
+        """Mean raw return of the last 100 training episodes (NaN if no episode ended)."""
+        tail = self.episode_returns[-SCORE_WINDOW:]
+        return float(np.mean(tail)) if tail.size else float("nan")
+
+
+def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
+    """``num_envs`` copies of the config's env (same-step autoreset, :func:`safevar.deep.envs.make_env`'s
+    snapshots); the action space must be Box or Discrete and the observation space a Box."""
+    n = config.num_envs if num_envs is None else num_envs
+    fns = [functools.partial(make_env, config.env, config.max_episode_steps) for _ in range(n)]
+    cls = gym.vector.AsyncVectorEnv if config.async_envs else gym.vector.SyncVectorEnv
+    try:
+        envs = cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    except gym.error.Error as exc:
+        raise ValueError(f"cannot make environment {config.env!r}: {exc}") from None
+    if not isinstance(envs.single_action_space, gym.spaces.Box | gym.spaces.Discrete):
+        envs.close()
+        raise ValueError(
+            f"{config.env} has a {type(envs.single_action_space).__name__} action space; "
+            "deep Safe OC needs Box or Discrete"
+        )
+    if not isinstance(envs.single_observation_space, gym.spaces.Box):
+        envs.close()
+        raise ValueError(f"{config.env} has a non-Box observation space; deep Safe OC needs a Box")
+    return envs
+
+
+# --------------------------------------------------------------------------------------------------- networks
+class MLPTorso(nn.Module):
+    """Two tanh layers (orthogonal init, gain sqrt 2) over the flattened observation: ``[K, n, *obs] -> [K, n, F]``."""
+
+    def __init__(
+        self, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...], hidden: int
+    ) -> None:
+        super().__init__()
+        trials, n_in = len(generators), int(np.prod(obs_shape))
+        self.obs_dims = len(obs_shape)
+        layers = [
+            BatchedLinear(trials, n_in, hidden),
+            nn.Tanh(),
+            BatchedLinear(trials, hidden, hidden),
+            nn.Tanh(),
+        ]
+        for layer in layers[::2]:
+            orthogonal_init(layer, math.sqrt(2), generators)
+        self.body = nn.Sequential(*layers)
+        self.features = hidden
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.body(obs.flatten(2) if self.obs_dims != 1 else obs)
+
+
+def make_torso(
+    kind: str, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...], hidden: int = 64
+) -> nn.Module:
+    """A torso of K trials mapping ``[K, rows, *obs_shape]`` floats to ``[K, rows, features]`` (its ``features``).
+
+    Only ``"mlp"`` here; the shared torso module of the pixel agents has the same signature.
+    """
+    if kind == "mlp":
+        return MLPTorso(generators, tuple(obs_shape), hidden)
+    raise ValueError(f"unknown torso {kind!r}; choose from {', '.join(TORSOS)}")
+
+
+def _head(generators: Sequence[torch.Generator], n_in: int, n_out: int, gain: float) -> BatchedLinear:
+    layer = BatchedLinear(len(generators), n_in, n_out)
+    orthogonal_init(layer, gain, generators)
+    return layer
+
+
+class Heads(NamedTuple):
+    """The option heads at a batch of states, all ``[K, n, W, ...]``."""
+
+    intra: torch.Tensor  # Box: the Gaussian means [K, n, W, A]; Discrete: the logits [K, n, W, A]
+    beta: torch.Tensor  # termination probabilities [K, n, W]
+    mu_logits: torch.Tensor  # logits of the policy over options [K, n, W]
+
+
+class Agent(nn.Module):
+    """The torso with the intra-option, option-policy and Q heads (one parameter buffer: PPO's actor + critic)."""
+
+    def __init__(self, config: Config, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...],
+                 n_actions: int, continuous: bool) -> None:  # fmt: skip
+        super().__init__()
+        W, hidden = config.options, config.hidden_size
+        self.options, self.n_actions, self.continuous = W, n_actions, continuous
+        self.torso = make_torso(config.torso, generators, obs_shape, hidden)
+        features = self.torso.features
+        self.intra = _head(generators, features, W * n_actions, 0.01)
+        if continuous:
+            self.actor_logstd = nn.Parameter(torch.zeros(len(generators), W, n_actions))
+        self.mu = _head(generators, features, W, 0.01)
+        self.critic_torso = (
+            None if config.shared_torso else make_torso(config.torso, generators, obs_shape, hidden)
+        )
+        self.q_head = _head(generators, features, W, 1.0)
+
+    def option_heads(self, features: torch.Tensor, termination: Termination) -> Heads:
+        k, n = features.shape[:2]
+        intra = self.intra(features).view(k, n, self.options, self.n_actions)
+        return Heads(intra, termination(features.detach()), self.mu(features))
+
+    def q(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """``Q(s, .)`` ``[K, n, W]``; ``features`` are the torso's (used when the torso is shared)."""
+        return self.q_head(features if self.critic_torso is None else self.critic_torso(obs))
+
+    def log_prob(self, heads: Heads, options: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``log pi_w(a | s)`` of the given options and actions, ``[K, n]``."""
+        index = options[..., None, None].expand(*options.shape, 1, self.n_actions)
+        out = heads.intra.gather(2, index).squeeze(2)  # [K, n, A]
+        if not self.continuous:
+            return out.log_softmax(-1).gather(-1, actions.long()[..., None]).squeeze(-1)
+        logstd = self.actor_logstd[:, None].expand_as(heads.intra).gather(2, index).squeeze(2)
+        z = (actions - out) * torch.exp(-logstd)
+        return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def entropy(self, heads: Heads, options: torch.Tensor) -> torch.Tensor:
+        """Entropy of the given options' policies, averaged over the rows, ``[K]``."""
+        if self.continuous:
+            per_option = (self.actor_logstd + 0.5 * (1.0 + math.log(2 * math.pi))).sum(-1)  # [K, W]
+            return per_option.gather(1, options).mean(1)
+        index = options[..., None, None].expand(*options.shape, 1, self.n_actions)
+        logits = heads.intra.gather(2, index).squeeze(2)
+        logp = logits.log_softmax(-1)
+        return -(logp.exp() * logp).sum(-1).mean(1)
+
+
+class Termination(nn.Module):
+    """``beta(s, w) = sigmoid(head(features))``, initialised near ``initial_beta`` everywhere."""
+
+    def __init__(
+        self, generators: Sequence[torch.Generator], features: int, options: int, initial_beta: float
+    ) -> None:
+        super().__init__()
+        self.head = _head(generators, features, options, 0.01)
+        with torch.no_grad():
+            self.head.bias.fill_(math.log(initial_beta / (1.0 - initial_beta)))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.head(features))
+
+
+class VarianceCritic(nn.Module):
+    """``sigma(s, w) = softplus(f(s))_w >= 0``, on its own torso (or the agent's features when shared)."""
+
+    def __init__(self, config: Config, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...],
+                 features: int) -> None:  # fmt: skip
+        super().__init__()
+        shared = config.shared_torso
+        self.torso = None if shared else make_torso(config.torso, generators, obs_shape, config.hidden_size)
+        self.head = _head(generators, features if shared else self.torso.features, config.options, 1.0)
+
+    def forward(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        return nn.functional.softplus(self.head(features if self.torso is None else self.torso(obs)))
+
+
+class Networks:
+    """The agent, its terminations and the variance critic of K trials, with one parameter buffer each."""
+
+    def __init__(self, config: Config, trials: int | Sequence[int], obs_shape: tuple[int, ...],
+                 action_space: gym.Space) -> None:  # fmt: skip
+        seeds = [trials] if isinstance(trials, int) else list(trials)
+        generators = [torch.Generator().manual_seed(s) for s in seeds]
+        continuous = isinstance(action_space, gym.spaces.Box)
+        n_actions = int(np.prod(action_space.shape)) if continuous else int(action_space.n)
+        self.agent = Agent(config, generators, obs_shape, n_actions, continuous)
+        features = self.agent.torso.features
+        self.termination = Termination(generators, features, config.options, config.initial_beta)
+        # Built last, so that it never changes the others' initialisation.
+        self.sigma = (
+            VarianceCritic(config, generators, obs_shape, features) if config.variance_critic else None
+        )
+        self.buffers = [ParameterBuffer(self.agent), ParameterBuffer(self.termination)]
+        if self.sigma is not None:
+            self.buffers.append(ParameterBuffer(self.sigma))
+        self.names = ["agent", "termination", "sigma"][: len(self.buffers)]
+
+    def evaluate(self, obs: torch.Tensor) -> tuple[Heads, torch.Tensor, torch.Tensor]:
+        """Heads, ``Q [K, n, W]`` and ``sigma [K, n, W]`` (zeros without a variance critic) at ``obs``."""
+        features = self.agent.torso(obs)
+        heads = self.agent.option_heads(features, self.termination)
+        q = self.agent.q(obs, features)
+        sigma = self.sigma(obs, features) if self.sigma is not None else torch.zeros_like(q)
+        return heads, q, sigma
+
+    def trial_state(self, k: int) -> dict[str, dict[str, torch.Tensor]]:
+        return {name: buffer.trial_state(k) for name, buffer in zip(self.names, self.buffers, strict=True)}
+
+    def load_trial_state(self, k: int, state: dict[str, dict[str, torch.Tensor]]) -> None:
+        for name, buffer in zip(self.names, self.buffers, strict=True):
+            buffer.load_trial_state(k, state[name])
+
+
+# ---------------------------------------------------------------------------------------------- the option maths
+def option_values(q: np.ndarray, sigma: np.ndarray, beta: np.ndarray, mu: np.ndarray, option: np.ndarray):
+    """Arrival values of an option at a state: ``(U, U_sigma, V, sigma_V)``.
+
+    ``q, sigma, beta, mu``: ``[..., W]`` at the states; ``option``: ``[...]`` the option that entered them.
+    ``V(s) = sum_w mu(w|s) Q(s, w)``, ``sigma_V(s) = sum_w mu(w|s) sigma(s, w)``,
+    ``U(s, w) = (1 - beta(s, w)) Q(s, w) + beta(s, w) V(s)`` and ``U_sigma`` the same mixture of sigma and sigma_V.
+    """
+    v, sigma_v = (mu * q).sum(-1), (mu * sigma).sum(-1)
+    pick = lambda x: np.take_along_axis(x, option[..., None], -1)[..., 0]  # noqa: E731
+    b = pick(beta)
+    return (1 - b) * pick(q) + b * v, (1 - b) * pick(sigma) + b * sigma_v, v, sigma_v
+
+
+def _accumulate(x: np.ndarray, carry: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """``A_t = x_t + carry_t (1 - end_t) A_{t+1}``: GAE's backward sum of per-step errors ``x`` (:func:`gae` with
+    zero values and these errors as rewards)."""
+    return gae(x, carry, np.zeros((x.shape[0] + 1, *x.shape[1:])), 1.0, ends=ends)
+
+
+def option_advantages(
+    rewards: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    q_t: np.ndarray,
+    u_tp1: np.ndarray,
+    sigma_t: np.ndarray,
+    u_sigma_tp1: np.ndarray,
+    *,
+    gamma: float,
+    gae_lambda: float,
+    variance_lambda: float,
+    psi: float | np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Advantages and critic targets of one rollout over the option chain; every array ``[T, ...]``.
+
+    ``q_t = Q(s_t, w_t)``, ``sigma_t = sigma(s_t, w_t)``; ``u_tp1 = U(s_{t+1}, w_t)`` and ``u_sigma_tp1 =
+    U_sigma(s_{t+1}, w_t)`` (:func:`option_values`; on a truncated step at the final observation; read nowhere on
+    a terminal one). ``psi`` broadcasts against ``[T, ...]`` (``psi_{w_t}`` per step).
+
+    ``delta_t = r_t + gamma (1 - terminated_t) U(s_{t+1}, w_t) - Q(s_t, w_t)`` (:func:`td_error`);
+    ``A_Q = sum_k (gamma lambda)^k delta_{t+k}`` within the episode; the variance errors
+    ``delta_t^2 + gamma_bar (1 - terminated_t) U_sigma(s_{t+1}, w_t) - sigma(s_t, w_t)``
+    (:func:`variance_td_target`) and ``A_sigma`` their sum with ``gamma_bar lambda``. Returns ``advantages``
+    (``A_Q - psi A_sigma``; exactly ``A_Q`` where psi is 0), ``q_advantages``, ``sigma_advantages``, ``deltas``,
+    ``q_targets`` and ``sigma_targets`` (the lambda-returns).
+    """
+    terminated = np.asarray(terminated, bool)
+    ends = terminated | np.asarray(truncated, bool)
+    discounts = gamma * (1.0 - terminated)
+    deltas = td_error(rewards, discounts, np.where(terminated, 0.0, u_tp1), q_t)
+    adv_q = _accumulate(deltas, discounts * gae_lambda, ends)
+    discounts_bar = gamma_bar(gamma, variance_lambda) * (1.0 - terminated)
+    sigma_errors = variance_td_target(deltas, discounts_bar, np.where(terminated, 0.0, u_sigma_tp1)) - sigma_t
+    adv_s = _accumulate(sigma_errors, discounts_bar * gae_lambda, ends)
+    psi = np.asarray(psi, float)
+    return {
+        "advantages": np.where(psi == 0, adv_q, adv_q - psi * adv_s),
+        "q_advantages": adv_q,
+        "sigma_advantages": adv_s,
+        "deltas": deltas,
+        "q_targets": adv_q + q_t,
+        "sigma_targets": adv_s + sigma_t,
+    }
+
+
+def option_targets(
+    q: np.ndarray,
+    sigma: np.ndarray,
+    beta: np.ndarray,
+    mu: np.ndarray,
+    previous: np.ndarray,
+    carried: np.ndarray,
+    psi: np.ndarray,
+    deliberation_cost: float,
+) -> dict[str, np.ndarray]:
+    """What the termination (eq. 6) and option-policy (eq. 7) gradients weigh, at states ``s``.
+
+    ``q, sigma, beta, mu``: ``[..., W]``; ``previous``: ``[...]`` the option that entered ``s`` (read where
+    ``carried``, i.e. ``s`` is not an episode start); ``psi``: ``psi_w``, broadcasting against ``[..., W]``.
+
+    Returns ``termination`` ``[...]``: ``A_Q(s, w) - psi_w A_sigma(s, w) + deliberation_cost`` for ``w =
+    previous`` (0 where not carried), with ``A_Q = Q(s, w) - V(s)`` and ``A_sigma = sigma(s, w) - sigma_V(s)``;
+    ``option`` ``[..., W]``: ``X(s, w') - sum_v mu(v|s) X(s, v)`` with ``X = Q - psi sigma``; ``option_weight``
+    ``[...]``: ``beta(s, previous)`` where carried, 1 at an episode start.
+    """
+    _, _, v, sigma_v = option_values(q, sigma, beta, mu, previous)
+    pick = lambda x: np.take_along_axis(x, previous[..., None], -1)[..., 0]  # noqa: E731
+    psi = np.broadcast_to(psi, q.shape)
+    psi_prev = pick(psi)
+    termination = (pick(q) - v) - np.where(psi_prev == 0, 0.0, psi_prev * (pick(sigma) - sigma_v))
+    x = q - psi * sigma
+    return {
+        "termination": np.where(carried, termination + deliberation_cost, 0.0),
+        "option": x - (mu * x).sum(-1, keepdims=True),
+        "option_weight": np.where(carried, pick(beta), 1.0),
+    }
+
+
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
+    var = float(np.var(target))
+    return float("nan") if var == 0 else 1.0 - float(np.var(target - pred)) / var
+
+
+# --------------------------------------------------------------------------------------------------- training
+def train(
+    config: Config,
+    *,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool | Callable[[int], None] = False,
+    max_iterations: int | None = None,
+) -> Result:
+    """Train one trial (a batch of one); with ``run_dir``, write its folder. Arguments as Safe PPO's ``train``."""
+    run_dirs = None if run_dir is None else [run_dir]
+    return train_batch(
+        [config], run_dirs=run_dirs, resume=resume, progress=progress, max_iterations=max_iterations
+    )[0]
+
+
+def train_batch(
+    configs: Sequence[Config],
+    *,
+    run_dirs: Sequence[str | Path] | None = None,
+    resume: bool = False,
+    progress: bool | Callable[[int], None] = False,
+    max_iterations: int | None = None,
+) -> list[Result]:
+    """Train K trials at once in this process; ``configs`` may differ only in ``psi`` and ``seed``.
+
+    Trial k writes ``run_dirs[k]`` (config.json, metrics.csv, episodes.csv, tensorboard/, checkpoint.pt) and its
+    numbers equal those of ``train(configs[k])``. ``resume`` continues every trial from its checkpoint (lagging
+    trials are first brought up to the others, :func:`safevar.deep.batch.catch_up`); ``max_iterations`` stops after
+    that many iterations in this call, as if killed after the last checkpoint.
+    """
+    configs = list(configs)
+    batch.check_batch(configs)
+    paths = batch.check_run_dirs(run_dirs, len(configs))
+    torch.set_num_threads(configs[0].torch_threads)
+    ckpts = None
+    if resume:
+        if paths is None:
+            raise FileNotFoundError("nothing to resume: no run_dir given")
+        ckpts = [_load_for_resume(config, path) for config, path in zip(configs, paths, strict=True)]
+
+        def advance(lagging: list[int], iteration: int) -> None:
+            pick = [configs[k] for k in lagging], [paths[k] for k in lagging], [ckpts[k] for k in lagging]
+            _run(*pick, False, None, until=iteration)
+
+        ckpts = batch.catch_up(ckpts, advance, lambda k: load_checkpoint(paths[k] / CHECKPOINT_NAME))
+    return _run(configs, paths, ckpts, progress, max_iterations)
+
+
+def _load_for_resume(config: Config, path: Path) -> dict[str, Any]:
+    ckpt_path = path / CHECKPOINT_NAME
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {path}")
+    ckpt = load_checkpoint(ckpt_path)
+    try:
+        saved = config_from_dict(Config, ckpt["config"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{ckpt_path} has no valid config ({exc})") from None
+    if saved != config:
+        raise ValueError(
+            f"{ckpt_path} was written by a different config; resume with the run's own config.json"
+        )
+    return ckpt
+
+
+def _run(configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None,
+         progress: bool | Callable[[int], None], max_iterations: int | None, until: int | None = None) -> list[Result]:  # fmt: skip
+    config = configs[0]
+    end = config.num_iterations if until is None else until
+    group = _Group(configs, paths, ckpts, end)
+    try:
+        batch.run_pipelined(
+            [group], end=end, max_iterations=max_iterations, progress=progress,
+            total_steps=config.num_iterations * config.batch_size * len(configs),
+            initial_steps=group.state.global_step * len(configs),
+        )  # fmt: skip
+    finally:
+        group.close()
+    return [group.state.result(k, paths[k] if paths else None) for k in range(group.state.k)]
+
+
+class _Trials:
+    """Everything that changes during training, for K trials: networks, optimiser, normalisers, option state."""
+
+    def __init__(self, configs: list[Config], obs_shape: tuple[int, ...], action_space: gym.Space) -> None:
+        config = configs[0]
+        self.configs, self.k, self.e, self.w = configs, len(configs), config.num_envs, config.options
+        self.nets = Networks(config, [c.seed for c in configs], obs_shape, action_space)
+        self.optimizer = BatchedAdam(self.nets.buffers, eps=1e-5)
+        self.act_rngs, self.minibatch_rngs = [], []
+        for c in configs:
+            act_seed, minibatch_seed = np.random.SeedSequence(c.seed).spawn(2)
+            self.act_rngs.append(np.random.default_rng(act_seed))
+            self.minibatch_rngs.append(np.random.default_rng(minibatch_seed))
+        self.psi = np.stack([c.psi_per_option for c in configs])  # [K, W]
+        self.obs_rms = RunningMeanStd(self.k, obs_shape) if config.norm_obs else None
+        self.return_rms = RunningMeanStd(self.k, ()) if config.norm_reward else None
+        self.discounted_return = np.zeros((self.k, self.e))
+        self.episode_return = np.zeros((self.k, self.e))
+        self.episode_length = np.zeros((self.k, self.e), np.int64)
+        self.option = np.zeros((self.k, self.e), np.int64)  # the option that entered the current state
+        self.new_episode = np.ones((self.k, self.e), bool)  # the current state starts an episode
+        self.episodes: list[list[tuple[int, float, int]]] = [
+            [] for _ in configs
+        ]  # (step, raw return, length)
+        self.metrics: list[list[list[float]]] = [[] for _ in configs]
+        self.warned: list[set[str]] = [set() for _ in configs]
+        self.iteration = 0
+        self.global_step = 0
+        self.obs_raw = np.zeros((self.k, self.e, *obs_shape))
+
+    def checkpoint(self, k: int, snapshots: list[dict[str, Any]], finished: bool) -> dict[str, Any]:
+        """Trial k's complete state (its envs' ``snapshots`` included)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "config": config_to_dict(self.configs[k]),
+            "finished": finished,
+            "iteration": self.iteration,
+            "global_step": self.global_step,
+            "networks": self.nets.trial_state(k),
+            "optimizer": self.optimizer.trial_state(k),
+            "obs_rms": self.obs_rms.trial_state(k) if self.obs_rms is not None else {},
+            "return_rms": self.return_rms.trial_state(k) if self.return_rms is not None else {},
+            "discounted_return": torch.from_numpy(self.discounted_return[k].copy()),
+            "episode_return": torch.from_numpy(self.episode_return[k].copy()),
+            "episode_length": torch.from_numpy(self.episode_length[k].copy()),
+            "option": torch.from_numpy(self.option[k].copy()),
+            "new_episode": torch.from_numpy(self.new_episode[k].copy()),
+            "episodes": torch.tensor(self.episodes[k], dtype=torch.float64).reshape(-1, 3),
+            "metrics": torch.tensor(self.metrics[k], dtype=torch.float64).reshape(
+                -1, len(metric_names(self.w))
+            ),
+            "warned": sorted(self.warned[k]),
+            "act_rng": self.act_rngs[k].bit_generator.state,
+            "minibatch_rng": self.minibatch_rngs[k].bit_generator.state,
+            "obs_raw": torch.from_numpy(np.array(self.obs_raw[k], np.float64)),
+            "env_snapshots": snapshots,
+        }
+
+    def restore(self, k: int, ckpt: dict[str, Any]) -> None:
+        """Load trial k from a checkpoint written by :meth:`checkpoint` (its envs are restored separately)."""
+        self.nets.load_trial_state(k, ckpt["networks"])
+        self.optimizer.load_trial_state(k, ckpt["optimizer"])
+        if self.obs_rms is not None:
+            self.obs_rms.load_trial_state(k, ckpt["obs_rms"])
+        if self.return_rms is not None:
+            self.return_rms.load_trial_state(k, ckpt["return_rms"])
+        for name in ("discounted_return", "episode_return", "episode_length", "option", "new_episode"):
+            getattr(self, name)[k] = ckpt[name].numpy()
+        self.episodes[k] = [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
+        self.metrics[k] = ckpt["metrics"].tolist()
+        self.warned[k] = set(ckpt["warned"])
+        self.act_rngs[k].bit_generator.state = ckpt["act_rng"]
+        self.minibatch_rngs[k].bit_generator.state = ckpt["minibatch_rng"]
+        self.iteration = int(ckpt["iteration"])
+        self.global_step = int(ckpt["global_step"])
+        self.obs_raw[k] = ckpt["obs_raw"].numpy()
+
+    def result(self, k: int, run_dir: Path | None) -> Result:
+        names = metric_names(self.w)
+        metrics = np.array(self.metrics[k], np.float64).reshape(-1, len(names))
+        episodes = np.array(self.episodes[k], np.float64).reshape(-1, 3)
+        parameters = {
+            f"{net}.{n}": t for net, state in self.nets.trial_state(k).items() for n, t in state.items()
+        }
+        return Result(
+            config=self.configs[k],
+            metrics={name: metrics[:, i] for i, name in enumerate(names)},
+            episode_returns=episodes[:, 1],
+            episode_lengths=episodes[:, 2].astype(np.int64),
+            episode_steps=episodes[:, 0].astype(np.int64),
+            parameters=parameters,
+            run_dir=run_dir,
+        )
+
+
+class _Group:
+    """The batch's vector env and state (a :class:`safevar.deep.batch.Group` of one)."""
+
+    def __init__(self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None,
+                 end: int) -> None:  # fmt: skip
+        config = configs[0]
+        self.paths, self.end = paths, end
+        self.folders: list[TrialFolder] = []
+        self.envs = make_vector_env(config, len(configs) * config.num_envs)
+        try:
+            self._start(configs, paths, ckpts)
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(
+        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None
+    ) -> None:
+        config = configs[0]
+        obs_shape = tuple(self.envs.single_observation_space.shape)
+        self.state = state = _Trials(configs, obs_shape, self.envs.single_action_space)
+        seeds = trial_seeds([c.seed for c in configs], config.num_envs)
+        if ckpts is not None:
+            self.envs.reset(seed=seeds)
+            _restore(state, ckpts, self.envs)
+        else:
+            state.obs_raw = self.envs.reset(seed=seeds)[0].reshape(state.obs_raw.shape)
+            if state.obs_rms is not None:
+                state.obs_rms.update(state.obs_raw)
+        if paths is not None:
+            purge = state.global_step if ckpts is not None else None
+            self.folders = [
+                TrialFolder(p, config_to_dict(c), c.tensorboard, purge)
+                for c, p in zip(configs, paths, strict=True)
+            ]
+        self.obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
+        self.done_this_call = 0
+        self.last_time = time.perf_counter()
+
+    @property
+    def iteration(self) -> int:
+        return self.state.iteration
+
+    @property
+    def steps_per_iteration(self) -> int:
+        return self.state.configs[0].batch_size * self.state.k
+
+    def rollout(self) -> dict[str, Any]:
+        return _rollout(self)
+
+    def learn(self, rollout: dict[str, Any]) -> dict[str, Any]:
+        return _learn(self, rollout)
+
+    def finish(self, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
+        return _finish(self, rollout, stats)
+
+    def close(self) -> None:
+        self.envs.close()
+        for folder in self.folders:
+            folder.close()
+
+
+def _restore(state: _Trials, ckpts: list[dict[str, Any]], envs: gym.vector.VectorEnv) -> None:
+    try:
+        for k, ckpt in enumerate(ckpts):
+            state.restore(k, ckpt)
+        restored = set_snapshots(envs, [snap for ckpt in ckpts for snap in ckpt["env_snapshots"]])
+    except (KeyError, RuntimeError, TypeError, IndexError, ValueError) as exc:
+        raise ValueError(
+            f"checkpoint does not match this config: {' '.join(str(exc).split())[:200]}"
+        ) from None
+    if not all(restored):  # envs whose state cannot be restored start fresh episodes (and fresh options)
+        seeds = trial_seeds([c.seed + 1_000_003 * state.iteration for c in state.configs], state.e)
+        obs, _ = envs.reset(seed=seeds)
+        state.obs_raw = obs.reshape(state.obs_raw.shape)
+        state.episode_return[:] = 0.0
+        state.episode_length[:] = 0
+        state.discounted_return[:] = 0.0
+        state.new_episode[:] = True
+
+
+def _sample(probs: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Inverse-CDF draws from the rows of ``probs [..., n]`` with uniforms ``u [...]``."""
+    cum = np.cumsum(probs, -1)
+    return np.minimum((cum <= u[..., None] * cum[..., -1:]).sum(-1), probs.shape[-1] - 1)
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(-1, keepdims=True))
+    return z / z.sum(-1, keepdims=True)
+
+
+def _choose_options(beta: np.ndarray, mu: np.ndarray, previous: np.ndarray, new_episode: np.ndarray,
+                    u_term: np.ndarray, u_option: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The option at each state: ``mu``'s draw at an episode start or where the entering option terminated
+    (``u_term < beta(s, previous)``), the entering option otherwise. Returns ``(option, terminated)``."""
+    b = np.take_along_axis(beta, previous[..., None], -1)[..., 0]
+    fired = ~new_episode & (u_term < b)
+    return np.where(new_episode | fired, _sample(mu, u_option), previous), fired
+
+
+def _rollout(part: _Group) -> dict[str, Any]:
+    """``num_steps`` steps of every env: choose the option (terminate / mu), act with it, step the envs."""
+    state, envs = part.state, part.envs
+    config = state.configs[0]
+    k_trials, n_envs, steps = state.k, state.e, config.num_steps
+    agent = state.nets.agent
+    obs_shape = state.obs_raw.shape[2:]
+    space = envs.single_action_space
+    frac = 1.0 - state.iteration / config.num_iterations if config.anneal_lr else 1.0
+    lrs = [config.learning_rate, config.termination_learning_rate, config.sigma_learning_rate]
+    act_shape = (agent.n_actions,) if agent.continuous else ()
+    out: dict[str, Any] = {
+        "lrs": [frac * lr for lr in lrs][: len(state.nets.buffers)],
+        "obs": np.zeros((k_trials, steps, n_envs, *obs_shape), np.float32),  # trial-major: [K, T * E] views
+        "actions": np.zeros((k_trials, steps, n_envs, *act_shape), np.float32),
+        "options": np.zeros((k_trials, steps, n_envs), np.int64),
+        "previous": np.zeros((k_trials, steps, n_envs), np.int64),
+        "carried": np.zeros((k_trials, steps, n_envs), bool),
+        "fired": np.zeros((k_trials, steps, n_envs), bool),
+        "rewards": np.zeros((k_trials, steps, n_envs)),
+        "terminated": np.zeros((k_trials, steps, n_envs), bool),
+        "truncated": np.zeros((k_trials, steps, n_envs), bool),
+        "final_obs": np.zeros((k_trials, steps, n_envs, *obs_shape), np.float32),
+        "finished": [[] for _ in range(k_trials)],
+    }
+    if agent.continuous:
+        std = np.exp(agent.actor_logstd.detach().numpy().astype(np.float64))  # [K, W, A]
+        low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+    obs = part.obs
+    for t in range(steps):
+        out["obs"][:, t] = obs
+        with torch.no_grad():
+            x = pad_rows(torch.from_numpy(obs))
+            features = agent.torso(x)
+            heads = agent.option_heads(features, state.nets.termination)
+        intra = heads.intra[:, :n_envs].numpy().astype(np.float64)  # [K, E, W, A]
+        beta = heads.beta[:, :n_envs].numpy().astype(np.float64)
+        mu = _softmax(heads.mu_logits[:, :n_envs].numpy().astype(np.float64))
+        # Each trial draws the same numbers every step from its own stream, whatever happens: K-independent.
+        draws = [rng.random((3, n_envs)) for rng in state.act_rngs]
+        noise = np.stack([rng.standard_normal((n_envs, *act_shape)) for rng in state.act_rngs])
+        u_term, u_option, u_action = (np.stack([d[i] for d in draws]) for i in range(3))
+        option, fired = _choose_options(beta, mu, state.option, state.new_episode, u_term, u_option)
+        out["options"][:, t], out["previous"][:, t] = option, state.option
+        out["carried"][:, t], out["fired"][:, t] = ~state.new_episode, fired
+        chosen = np.take_along_axis(intra, option[..., None, None], 2)[:, :, 0]  # [K, E, A]
+        if agent.continuous:
+            sd = np.take_along_axis(std[:, None], option[..., None, None], 2)[:, :, 0]
+            action = chosen + sd * noise
+            env_action = np.clip(action, low, high).reshape(k_trials * n_envs, *act_shape)
+        else:
+            action = _sample(_softmax(chosen), u_action)
+            env_action = action.reshape(-1)
+        out["actions"][:, t] = action
+        raw_next, reward, terminated, truncated, info = envs.step(env_action)
+        raw_next = raw_next.reshape(k_trials, n_envs, *obs_shape)
+        reward = reward.reshape(k_trials, n_envs)
+        terminated = terminated.reshape(k_trials, n_envs)
+        truncated = truncated.reshape(k_trials, n_envs)
+        state.global_step += n_envs
+        state.episode_return += reward
+        state.episode_length += 1
+        done = terminated | truncated
+        if config.reward_scale != 1.0:
+            reward = reward * config.reward_scale
+        if state.return_rms is not None:
+            state.discounted_return = state.discounted_return * config.gamma + reward
+            state.return_rms.update(state.discounted_return)
+            scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
+            reward = np.clip(reward / scale, -config.clip_reward, config.clip_reward)
+            state.discounted_return[done] = 0.0
+        out["rewards"][:, t] = reward
+        out["terminated"][:, t] = terminated
+        if state.obs_rms is not None:
+            state.obs_rms.update(raw_next)
+        if truncated.any():
+            final = np.zeros((k_trials, n_envs, *obs_shape))
+            for j in np.flatnonzero(truncated):
+                final[j // n_envs, j % n_envs] = info["final_obs"][j]
+            normalised = normalise_obs(final, state.obs_rms, config.clip_obs)
+            out["final_obs"][:, t][truncated] = normalised[truncated]
+            out["truncated"][:, t] = truncated
+        for k, i in zip(*np.nonzero(done), strict=True):
+            ret, length = float(state.episode_return[k, i]), int(state.episode_length[k, i])
+            state.episodes[k].append((state.global_step, ret, length))
+            out["finished"][k].append(ret)
+        state.episode_return[done] = 0.0
+        state.episode_length[done] = 0
+        state.option, state.new_episode = option, done  # the option resets where an episode ended
+        state.obs_raw = raw_next
+        obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)
+    part.obs = obs
+    return out
+
+
+class Minibatch(NamedTuple):
+    """One minibatch of every trial, ``[K, B, ...]``: what the losses read."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    options: torch.Tensor  # w_t, int64
+    previous: torch.Tensor  # w_{t-1}, int64 (read where carried)
+    logp_old: torch.Tensor
+    q_old: torch.Tensor  # Q(s_t, w_t) of the rollout
+    advantages: torch.Tensor  # A_Q - psi_w A_sigma
+    q_targets: torch.Tensor
+    sigma_targets: torch.Tensor
+    termination: torch.Tensor  # eq. 6's A_Q - psi A_sigma + xi at (s_t, w_{t-1}); 0 at episode starts
+    option: torch.Tensor  # eq. 7's X - baseline, [K, B, W]
+    option_weight: torch.Tensor  # beta(s_t, w_{t-1}), or 1 at an episode start
+
+
+def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Tensor]:
+    """Every loss of one minibatch, per trial ``[K]``; ``total`` is what the update minimises.
+
+    ``total = policy - ent_coef entropy + vf_coef value + variance + termination + option_policy
+    - option_ent_coef option_policy_entropy``.
+    """
+    eps = config.clip_coef
+    features = nets.agent.torso(mb.obs)
+    heads = nets.agent.option_heads(features, nets.termination)
+    # Intra-option policies (eq. 5): PPO's clipped surrogate on the penalised advantage.
+    log_ratio = nets.agent.log_prob(heads, mb.options, mb.actions) - mb.logp_old
+    ratio = log_ratio.exp()
+    adv = mb.advantages
+    if config.norm_adv:
+        adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+    policy = torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps)).mean(1)
+    entropy = nets.agent.entropy(heads, mb.options)
+    # Critics.
+    q = nets.agent.q(mb.obs, features).gather(-1, mb.options[..., None]).squeeze(-1)
+    if config.clip_vloss:
+        clipped = mb.q_old + (q - mb.q_old).clamp(-eps, eps)
+        value = 0.5 * torch.max((q - mb.q_targets) ** 2, (clipped - mb.q_targets) ** 2).mean(1)
+    else:
+        value = 0.5 * ((q - mb.q_targets) ** 2).mean(1)
+    variance = torch.zeros_like(value)
+    if nets.sigma is not None:
+        sigma = nets.sigma(mb.obs, features).gather(-1, mb.options[..., None]).squeeze(-1)
+        variance = 0.5 * ((sigma - mb.sigma_targets) ** 2).mean(1)
+    # Terminations (eq. 6): the gradient of beta(s, w) (A_Q - psi_w A_sigma + xi), at the states w entered.
+    beta = heads.beta.gather(-1, mb.previous[..., None]).squeeze(-1)
+    termination = (beta * mb.termination).mean(1)
+    # Policy over options (eq. 7): the weight times sum_w' grad mu(w'|s) (X(s, w') - baseline).
+    option_adv = mb.option
+    if config.norm_adv:
+        option_adv = option_adv / (option_adv.flatten(1).std(1)[:, None, None] + 1e-8)
+    logp_mu = heads.mu_logits.log_softmax(-1)
+    mu = logp_mu.exp()
+    option_policy = -(mb.option_weight * (mu * option_adv).sum(-1)).mean(1)
+    option_entropy = -(mu * logp_mu).sum(-1).mean(1)
+    total = policy + config.vf_coef * value + variance + termination + option_policy
+    if config.ent_coef:
+        total = total - config.ent_coef * entropy
+    if config.option_ent_coef:
+        total = total - config.option_ent_coef * option_entropy
+    return {
+        "total": total,
+        "policy_loss": policy,
+        "value_loss": value,
+        "variance_loss": variance,
+        "termination_loss": termination,
+        "option_policy_loss": option_policy,
+        "entropy": entropy,
+        "option_policy_entropy": option_entropy,
+        "approx_kl": ((ratio - 1) - log_ratio).mean(1),
+        "clip_fraction": ((ratio - 1.0).abs() > eps).float().mean(1),
+    }
+
+
+def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
+    """The rollout's critics and option heads at once, the advantages and targets, then the update."""
+    state = part.state
+    config = state.configs[0]
+    nets = state.nets
+    k_trials, n_envs, steps, W = state.k, state.e, config.num_steps, state.w
+    rows = steps * n_envs
+    obs_shape = state.obs_raw.shape[2:]
+    flat_obs = torch.from_numpy(rollout["obs"].reshape(k_trials, rows, *obs_shape))
+    flat_act = torch.from_numpy(rollout["actions"].reshape(k_trials, rows, *rollout["actions"].shape[3:]))
+    flat_opt = torch.from_numpy(rollout["options"].reshape(k_trials, rows))
+
+    def numpy64(x: torch.Tensor, n: int) -> np.ndarray:
+        return x[:, :n].numpy().astype(np.float64)
+
+    with torch.no_grad():
+        seen = pad_rows(torch.cat([flat_obs, torch.from_numpy(part.obs)], dim=1))  # S_0 .. S_T
+        heads, q, sigma = nets.evaluate(seen)
+        n = rows + n_envs
+        q_all, sigma_all, beta_all = numpy64(q, n), numpy64(sigma, n), numpy64(heads.beta, n)
+        mu_all = _softmax(numpy64(heads.mu_logits, n))
+        padded = (
+            pad_rows(torch.cat([flat_opt, flat_opt[:, :n_envs]], 1)),
+            pad_rows(torch.cat([flat_act, flat_act[:, :n_envs]], 1)),
+        )
+        logp_old = nets.agent.log_prob(heads, *padded)[:, :rows]
+        final = None
+        if rollout["truncated"].any():
+            final_in = pad_rows(torch.from_numpy(rollout["final_obs"].reshape(k_trials, rows, *obs_shape)))
+            f_heads, f_q, f_sigma = nets.evaluate(final_in)
+            final = (numpy64(f_q, rows), numpy64(f_sigma, rows), numpy64(f_heads.beta, rows),
+                     _softmax(numpy64(f_heads.mu_logits, rows)))  # fmt: skip
+
+    def time_major(
+        x: np.ndarray, length: int = steps
+    ) -> np.ndarray:  # [K, length * E, ...] -> [length, K, E, ...]
+        return np.moveaxis(x.reshape(k_trials, length, n_envs, *x.shape[2:]), 1, 0)
+
+    q_t, sigma_t, beta_t, mu_t = (time_major(a, steps + 1) for a in (q_all, sigma_all, beta_all, mu_all))
+    options = rollout["options"].transpose(1, 0, 2)  # [T, K, E]
+    u, u_sigma, _, _ = option_values(q_t[1:], sigma_t[1:], beta_t[1:], mu_t[1:], options)
+    truncated = rollout["truncated"].transpose(1, 0, 2)
+    if final is not None:
+        f_u, f_u_sigma, _, _ = option_values(*(time_major(a) for a in final), options)
+        u, u_sigma = np.where(truncated, f_u, u), np.where(truncated, f_u_sigma, u_sigma)
+    pick = lambda x: np.take_along_axis(x, options[..., None], -1)[..., 0]  # noqa: E731
+    psi_t = state.psi[np.arange(k_trials)[None, :, None], options]  # psi_{w_t}, [T, K, E]
+    targets = option_advantages(
+        rollout["rewards"].transpose(1, 0, 2), rollout["terminated"].transpose(1, 0, 2), truncated,
+        pick(q_t[:-1]), u, pick(sigma_t[:-1]), u_sigma,
+        gamma=config.gamma, gae_lambda=config.gae_lambda, variance_lambda=config.variance_lambda, psi=psi_t,
+    )  # fmt: skip
+    previous = rollout["previous"].transpose(1, 0, 2)
+    carried = rollout["carried"].transpose(1, 0, 2)
+    heads_t = option_targets(
+        q_t[:-1], sigma_t[:-1], beta_t[:-1], mu_t[:-1], previous, carried, state.psi[None, :, None, :],
+        config.deliberation_cost,
+    )  # fmt: skip
+
+    def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E, ...] -> [K, T * E, ...] float32
+        x = np.ascontiguousarray(np.moveaxis(x, 0, 1), np.float32)
+        return torch.from_numpy(x.reshape(k_trials, rows, *x.shape[3:]))
+
+    old_q = pick(q_t[:-1])
+    data = Minibatch(
+        obs=flat_obs, actions=flat_act, options=flat_opt,
+        previous=torch.from_numpy(rollout["previous"].reshape(k_trials, rows)), logp_old=logp_old,
+        q_old=trial_major(old_q), advantages=trial_major(targets["advantages"]),
+        q_targets=trial_major(targets["q_targets"]), sigma_targets=trial_major(targets["sigma_targets"]),
+        termination=trial_major(heads_t["termination"]), option=trial_major(heads_t["option"]),
+        option_weight=trial_major(heads_t["option_weight"]),
+    )  # fmt: skip
+    stats = _update(config, state, rollout["lrs"], data)
+    # Diagnostics of the rollout's options (per trial).
+    q_targets = np.moveaxis(targets["q_targets"], 1, 0)
+    sigma_targets = np.moveaxis(targets["sigma_targets"], 1, 0)
+    old_sigma = np.moveaxis(pick(sigma_t[:-1]), 1, 0)
+    entered_beta = np.take_along_axis(beta_t[:-1], previous[..., None], -1)[..., 0]  # [T, K, E]
+    opts, carried_k = rollout["options"], rollout["carried"]
+    activations = (~carried_k).sum((1, 2)) + rollout["fired"].sum((1, 2))
+    stats["explained_variance_value"] = np.array(
+        [explained_variance(np.moveaxis(old_q, 1, 0)[k], q_targets[k]) for k in range(k_trials)]
+    )
+    stats["explained_variance_sigma"] = np.array(
+        [explained_variance(old_sigma[k], sigma_targets[k]) if nets.sigma is not None else float("nan")
+         for k in range(k_trials)]
+    )  # fmt: skip
+    stats["option_policy_entropy"] = -(mu_t[:-1] * np.log(np.maximum(mu_t[:-1], 1e-300))).sum(-1).mean((0, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        stats["termination_rate"] = rollout["fired"].sum((1, 2)) / carried_k.sum((1, 2))
+        stats["mean_option_duration"] = np.where(activations > 0, rows / np.maximum(activations, 1), np.nan)
+        for w in range(W):
+            stats[f"usage_option_{w}"] = (opts == w).mean((1, 2))
+            entered = carried & (previous == w)  # [T, K, E]
+            stats[f"beta_option_{w}"] = (entered_beta * entered).sum((0, 2)) / entered.sum((0, 2))
+    stats["mean_beta"] = np.where(
+        carried.any((0, 2)), (entered_beta * carried).sum((0, 2)) / np.maximum(carried.sum((0, 2)), 1), np.nan
+    )
+    return stats
+
+
+def _update(config: Config, state: _Trials, lrs: list[float], data: Minibatch) -> dict[str, np.ndarray]:
+    """``update_epochs`` epochs over the batch, every trial on its own minibatches; one backward pass for all trials
+    and networks, each buffer's gradient clipped per trial on its own. With ``target_kl``, a trial whose KL exceeds
+    it stops updating (its parameters and Adam state freeze) until the next iteration."""
+    nets = state.nets
+    k_trials, size = data.advantages.shape
+    trials = torch.arange(k_trials)[:, None]
+    active = np.ones(k_trials, bool)
+    last: dict[str, torch.Tensor] = {}
+    clip_sum, minibatches = torch.zeros(k_trials), torch.zeros(k_trials)
+    for _ in range(config.update_epochs):
+        # a stopped trial draws no order, so its generator stays where it would be had it run alone
+        order = torch.from_numpy(np.stack([
+            rng.permutation(size) if on else np.arange(size)
+            for rng, on in zip(state.minibatch_rngs, active, strict=True)
+        ]))  # fmt: skip
+        for start in range(0, size, config.minibatch_size):
+            mb = order[:, start : start + config.minibatch_size]
+            out = losses(config, nets, Minibatch(*(x[trials, mb] for x in data)))
+            for buffer in nets.buffers:
+                buffer.zero_grad()
+            out["total"].sum().backward()
+            grads = [buffer.grad() for buffer in nets.buffers]
+            for grad in grads:
+                clip_grad_norm_per_trial(grad, config.max_grad_norm)
+            state.optimizer.step(grads, lrs, active)
+            with torch.no_grad():
+                now = torch.from_numpy(active)
+                last = {
+                    name: torch.where(now, value.detach(), last[name]) if name in last else value.detach()
+                    for name, value in out.items()
+                    if name not in ("total", "clip_fraction", "option_policy_entropy")
+                }
+                clip_sum += torch.where(now, out["clip_fraction"].detach(), 0.0)
+                minibatches += now.float()
+        if config.target_kl:
+            active &= ~(last["approx_kl"].numpy() > config.target_kl)
+            if not active.any():
+                break
+    stats = {name: value.numpy().astype(np.float64) for name, value in last.items()}
+    if nets.sigma is None:
+        stats["variance_loss"] = np.full(k_trials, np.nan)
+    stats["clip_fraction"] = (clip_sum / minibatches.clamp(min=1)).numpy().astype(np.float64)
+    return stats
+
+
+def _finish(part: _Group, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
+    """Metrics of the iteration that just ended, the option warnings; the checkpoints (taken now) if one is due."""
+    state = part.state
+    config = state.configs[0]
+    names = metric_names(state.w)
+    state.iteration += 1
+    part.done_this_call += 1
+    now = time.perf_counter()
+    elapsed, part.last_time = now - part.last_time, now
+    for k in range(state.k):
+        recent = [r for _, r, _ in state.episodes[k][-SCORE_WINDOW:]]
+        finished = rollout["finished"][k]
+        row = {
+            "iteration": state.iteration,
+            "global_step": state.global_step,
+            "episodic_return": float(np.mean(finished)) if finished else float("nan"),
+            "score": float(np.mean(recent)) if recent else float("nan"),
+            "episodes": len(state.episodes[k]),
+            "learning_rate": rollout["lrs"][0],
+            "steps_per_second": config.batch_size / elapsed,
+            **{name: float(values[k]) for name, values in stats.items()},
+        }
+        state.metrics[k].append([float(row[name]) for name in names])
+        _warn(state, k, row, float(stats["mean_beta"][k]))
+        if part.folders:
+            for name in names[2:]:
+                if math.isfinite(row[name]):
+                    part.folders[k].writer.add_scalar(f"deep_safe_oc/{name}", row[name], state.global_step)
+    last = state.iteration == config.num_iterations
+    if not part.folders or not (
+        last or state.iteration == part.end or state.iteration % config.checkpoint_every == 0
+    ):
+        return None
+    snapshots = get_snapshots(part.envs)
+    ckpts = [
+        state.checkpoint(k, snapshots[k * state.e : (k + 1) * state.e], finished=last) for k in range(state.k)
+    ]
+    return [
+        functools.partial(folder.write, ckpt, names, ckpt["metrics"].tolist(), _episode_rows(ckpt))
+        for folder, ckpt in zip(part.folders, ckpts, strict=True)
+    ]
+
+
+def _warn(state: _Trials, k: int, row: dict[str, float], mean_beta: float) -> None:
+    """Log (once per trial and kind) an option that takes over the steps, or terminations that saturate."""
+    config = state.configs[k]
+    usage = [row[f"usage_option_{w}"] for w in range(state.w)]
+    where = f"deep Safe OC (psi {config.psi}, seed {config.seed}), iteration {state.iteration}"
+    if state.w > 1 and max(usage) > USAGE_WARNING and "usage" not in state.warned[k]:
+        state.warned[k].add("usage")
+        log.warning("%s: option %d takes %.0f%% of the steps", where, int(np.argmax(usage)), 100 * max(usage))
+    if math.isfinite(mean_beta) and not BETA_SATURATION <= mean_beta <= 1 - BETA_SATURATION:
+        if "beta" not in state.warned[k]:
+            state.warned[k].add("beta")
+            log.warning("%s: the terminations saturate (mean beta %.4f)", where, mean_beta)
+
+
+def _episode_rows(ckpt: dict[str, Any]) -> list[tuple[int, float, int]]:
+    return [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
+
+
+# ------------------------------------------------------------------------------------------------- evaluation
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and validate a deep Safe OC checkpoint; a corrupt or foreign file is a ValueError."""
+    return ckpt_io.load_checkpoint(path, CHECKPOINT_FORMAT, (CHECKPOINT_VERSION,), name="deep Safe OC")
+
+
+def policy_from_checkpoint(ckpt: dict[str, Any]) -> tuple[Config, Networks, RunningMeanStd | None, gym.Space]:
+    """The config, the networks (a batch of one), the frozen observation statistics and the action space."""
+    try:
+        config = config_from_dict(Config, ckpt["config"])
+        envs = make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=1)
+        obs_shape, space = tuple(envs.single_observation_space.shape), envs.single_action_space
+        envs.close()
+        nets = Networks(config, [0], obs_shape, space)
+        nets.load_trial_state(0, ckpt["networks"])
+        rms = None
+        if config.norm_obs:
+            rms = RunningMeanStd(1, obs_shape)
+            rms.load_trial_state(0, ckpt["obs_rms"])
+    except (KeyError, RuntimeError, TypeError, AttributeError) as exc:
+        raise ValueError(
+            f"checkpoint is incomplete or inconsistent: {' '.join(str(exc).split())[:200]}"
+        ) from None
+    return config, nets, rms, space
+
+
+def evaluate(
+    ckpt: dict[str, Any],
+    episodes: int = 100,
+    *,
+    seed: int = 10_000,
+    deterministic: bool = False,
+    num_envs: int = 10,
+) -> np.ndarray:
+    """Raw returns of ``episodes`` fresh episodes of the checkpoint's options, with frozen obs statistics.
+
+    The episodes are split evenly over ``num_envs`` envs, each counting only its own quota; each episode starts
+    with an option drawn from mu, which then terminates and is redrawn as in training. ``deterministic`` takes the
+    policies' means (or most likely actions), mu's most likely option and terminates where ``beta > 0.5``.
+    """
+    quota = episode_quotas(episodes, num_envs)
+    config, nets, rms, space = policy_from_checkpoint(ckpt)
+    envs = make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=len(quota))
+    rng = np.random.default_rng(seed)
+    n = len(quota)
+    agent = nets.agent
+    returns: list[float] = []
+    counts, running = np.zeros(n, np.int64), np.zeros(n)
+    option, new_episode = np.zeros((1, n), np.int64), np.ones((1, n), bool)
+    try:
+        obs, _ = envs.reset(seed=seed)
+        while (counts < quota).any():
+            with torch.no_grad():
+                x = torch.from_numpy(normalise_obs(obs[None].astype(np.float64), rms, config.clip_obs))
+                heads = agent.option_heads(agent.torso(x), nets.termination)
+            intra = heads.intra.numpy().astype(np.float64)
+            beta, mu = (
+                heads.beta.numpy().astype(np.float64),
+                _softmax(heads.mu_logits.numpy().astype(np.float64)),
+            )
+            u = rng.random((3, 1, n))
+            if deterministic:
+                u[0], mu = 0.5, (mu == mu.max(-1, keepdims=True)).astype(float)
+            option, _ = _choose_options(beta, mu, option, new_episode, u[0], u[1])
+            chosen = np.take_along_axis(intra, option[..., None, None], 2)[0, :, 0]
+            if agent.continuous:
+                std = np.exp(agent.actor_logstd.detach().numpy()[0].astype(np.float64))[option[0]]
+                action = chosen if deterministic else chosen + std * rng.standard_normal(chosen.shape)
+                action = np.clip(action, space.low, space.high)
+            else:
+                probs = _softmax(chosen)
+                action = probs.argmax(-1) if deterministic else _sample(probs, u[2, 0])
+            obs, reward, terminated, truncated, _ = envs.step(action)
+            running += reward
+            new_episode = (terminated | truncated)[None]
+            for i in np.flatnonzero(new_episode[0]):
+                if counts[i] < quota[i]:
+                    returns.append(float(running[i]))
+                    counts[i] += 1
+                running[i] = 0.0
+    finally:
+        envs.close()
+    return np.asarray(returns)
