@@ -25,7 +25,16 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "tabular Safe Option-Critic, one batch per psi",
     ),
     (("train", "safe-ppo"), "safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
-    (("evaluate",), "safevar.experiments.evaluate_run", "evaluate a saved Safe PPO run: mean, std, CVaR"),
+    (
+        ("train", "deep-safe-oc"),
+        "safevar.experiments.deep_safe_oc_run",
+        "deep Safe Option-Critic on a Gymnasium env (Box or Discrete actions)",
+    ),
+    (
+        ("evaluate",),
+        "safevar.experiments.evaluate_run",
+        "evaluate a saved Safe PPO or deep Safe OC run: mean, std, CVaR",
+    ),
     (
         ("reproduce",),
         "safevar.experiments.reproduce",

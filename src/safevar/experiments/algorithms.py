@@ -25,6 +25,7 @@ import numpy as np
 REGISTRY: dict[str, str] = {
     "safe-ac": "safevar.experiments.safe_ac_run",
     "safe-oc": "safevar.experiments.safe_oc_run",
+    "deep-safe-oc": "safevar.experiments.deep_safe_oc_run",  # before safe-ppo: report asks it first (same layout)
     "safe-ppo": "safevar.experiments.safe_ppo_run",
 }
 

@@ -1,5 +1,5 @@
-"""``safevar evaluate RUN_DIR``: fresh rollouts of saved Safe PPO policies; mean, std and CVaR(10%) of the
-return.
+"""``safevar evaluate RUN_DIR``: fresh rollouts of saved Safe PPO or deep Safe OC policies; mean, std and CVaR(10%)
+of the return.
 
 ``RUN_DIR`` is one trial folder (it holds ``checkpoint.pt``) or a sweep folder (every ``checkpoint.pt`` below
 it). The observation statistics saved in each checkpoint are used frozen. Results go to
@@ -48,24 +48,40 @@ def find_checkpoints(run_dir: Path) -> list[Path]:
     return found
 
 
+def load_any(path: Path) -> tuple[Any, dict[str, Any]]:
+    """``(agent module, checkpoint)`` of a Safe PPO or a deep Safe OC checkpoint (a foreign file: Safe PPO's error)."""
+    from safevar.deep import safe_oc, safe_ppo
+
+    try:
+        return safe_ppo, safe_ppo.load_checkpoint(path)
+    except ValueError as not_ppo:
+        try:
+            return safe_oc, safe_oc.load_checkpoint(path)
+        except ValueError:
+            raise not_ppo from None
+
+
+def _psi(value: Any) -> float | list[float]:
+    return [float(v) for v in value] if isinstance(value, list | tuple) else float(value)
+
+
 def evaluate_run(
     run_dir: Path, episodes: int = 100, seed: int = 10_000, deterministic: bool = False
 ) -> dict[str, Any]:
     """Evaluate every checkpoint of a run; return (and write) the evaluation record."""
     from safevar.analysis.risk import cvar, std_across_trials
-    from safevar.deep.safe_ppo import evaluate, load_checkpoint
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     rows = []
     for path in find_checkpoints(run_dir):
-        ckpt = load_checkpoint(path)
-        returns = evaluate(ckpt, episodes, seed=seed, deterministic=deterministic)
+        agent, ckpt = load_any(path)
+        returns = agent.evaluate(ckpt, episodes, seed=seed, deterministic=deterministic)
         rows.append(
             {
                 "trial": str(path.parent.relative_to(run_dir)) if path.parent != run_dir else ".",
                 "env_id": ckpt["config"]["env"],
-                "psi": float(ckpt["config"]["psi"]),
+                "psi": _psi(ckpt["config"]["psi"]),
                 "seed": int(ckpt["config"]["seed"]),
                 "trained_steps": int(ckpt["global_step"]),
                 "finished": bool(ckpt["finished"]),
@@ -76,12 +92,13 @@ def evaluate_run(
             }
         )
     per_psi = []
-    for psi in sorted({row["psi"] for row in rows}):
-        group = [row for row in rows if row["psi"] == psi]
+    psis = {json.dumps(row["psi"]): row["psi"] for row in rows}  # a per-option psi is a list
+    for psi in sorted(psis, key=lambda text: (isinstance(psis[text], list), psis[text])):
+        group = [row for row in rows if json.dumps(row["psi"]) == psi]
         means = np.array([row["mean"] for row in group])
         per_psi.append(
             {
-                "psi": psi,
+                "psi": group[0]["psi"],
                 "trials": len(group),
                 "mean": float(np.mean(means)),
                 "std_across_trials": std_across_trials(means),
@@ -106,7 +123,7 @@ def format_table(record: dict[str, Any]) -> str:
     lines = [f"{'trial':<24} {'psi':>6} {'episodes':>8} {'mean':>10} {'std':>9} {'CVaR10%':>10}"]
     for row in record["trials"]:
         lines.append(
-            f"{row['trial']:<24} {row['psi']:>6g} {row['episodes']:>8d} {row['mean']:>10.1f} "
+            f"{row['trial']:<24} {_psi_text(row['psi']):>6} {row['episodes']:>8d} {row['mean']:>10.1f} "
             f"{row['std']:>9.1f} {row['cvar_10']:>10.1f}"
         )
     if len(record["trials"]) > 1:
@@ -114,10 +131,14 @@ def format_table(record: dict[str, Any]) -> str:
         lines.append(f"{'per psi':<24} {'psi':>6} {'trials':>8} {'mean':>10} {'std(tr)':>9} {'CVaR10%':>10}")
         for row in record["per_psi"]:
             lines.append(
-                f"{'':<24} {row['psi']:>6g} {row['trials']:>8d} {row['mean']:>10.1f} "
+                f"{'':<24} {_psi_text(row['psi']):>6} {row['trials']:>8d} {row['mean']:>10.1f} "
                 f"{row['std_across_trials']:>9.1f} {row['mean_cvar_10']:>10.1f}"
             )
     return "\n".join(lines)
+
+
+def _psi_text(psi: float | list[float]) -> str:
+    return ",".join(f"{p:g}" for p in psi) if isinstance(psi, list) else f"{psi:g}"
 
 
 def run(args: argparse.Namespace) -> int:
