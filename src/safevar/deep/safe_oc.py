@@ -195,6 +195,9 @@ class Config:
     hidden_size: int = arg(64, "width of the torso's hidden layers")
     shared_torso: bool = arg(False, "one torso under every head; false: Q and sigma have torsos of their own")
     variance_critic: bool = arg(True, "train the variance critic (required when psi > 0)")
+    learn_options: bool = arg(
+        True, "train the option heads; false holds the initial options fixed and trains only the critics"
+    )
     norm_obs: bool = arg(True, "normalise observations with running statistics (saved in the checkpoint)")
     reward_scale: float = arg(1.0, "multiply every reward by this before any normalisation")
     norm_reward: bool = arg(True, "scale rewards by the running std of the discounted return")
@@ -519,8 +522,9 @@ def option_values(q: np.ndarray, sigma: np.ndarray, beta: np.ndarray, mu: np.nda
     """
     v, sigma_v = (mu * q).sum(-1), (mu * sigma).sum(-1)
     pick = lambda x: np.take_along_axis(x, option[..., None], -1)[..., 0]  # noqa: E731
-    b = pick(beta)
-    return (1 - b) * pick(q) + b * v, (1 - b) * pick(sigma) + b * sigma_v, v, sigma_v
+    b, q_w, sigma_w = pick(beta), pick(q), pick(sigma)
+    # written Q + beta (V - Q): with one option (V = Q) it is Q to the last bit
+    return q_w + b * (v - q_w), sigma_w + b * (sigma_v - sigma_w), v, sigma_v
 
 
 def _accumulate(x: np.ndarray, carry: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -1042,11 +1046,13 @@ def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Ten
     mu = logp_mu.exp()
     option_policy = -(mb.option_weight * (mu * option_adv).sum(-1)).mean(1)
     option_entropy = -(mu * logp_mu).sum(-1).mean(1)
-    total = policy + config.vf_coef * value + variance + termination + option_policy
-    if config.ent_coef:
-        total = total - config.ent_coef * entropy
-    if config.option_ent_coef:
-        total = total - config.option_ent_coef * option_entropy
+    total = config.vf_coef * value + variance
+    if config.learn_options:  # (off: policy evaluation of fixed options, e.g. against the exact option model)
+        total = total + policy + termination + option_policy
+        if config.ent_coef:
+            total = total - config.ent_coef * entropy
+        if config.option_ent_coef:
+            total = total - config.option_ent_coef * option_entropy
     return {
         "total": total,
         "policy_loss": policy,
