@@ -34,7 +34,9 @@ def main() -> None:
         ("deep-safe-oc", safe_oc, {"options": args.options}),
     ):
         base = module.Config(env=args.env, total_steps=args.steps, tensorboard=False, **extra)
-        configs = [dataclasses.replace(base, psi=p, seed=base.seed + k) for p in args.psi for k in range(args.trials)]
+        configs = [
+            dataclasses.replace(base, psi=p, seed=base.seed + k) for p in args.psi for k in range(args.trials)
+        ]
         start = time.perf_counter()
         results = module.train_batch(configs)
         seconds = time.perf_counter() - start
@@ -44,13 +46,17 @@ def main() -> None:
             scores = np.array([r.final_score for r in mine])
             usage = ""
             if name == "deep-safe-oc":
-                shares = np.mean([[r.metrics[f"usage_option_{w}"][-1] for w in range(args.options)] for r in mine], 0)
+                shares = np.mean(
+                    [[r.metrics[f"usage_option_{w}"][-1] for w in range(args.options)] for r in mine], 0
+                )
                 duration = np.mean([r.metrics["mean_option_duration"][-1] for r in mine])
                 usage = f"usage {' '.join(f'{u:.2f}' for u in shares)}, duration {duration:.1f}"
             std = scores.std(ddof=1) if scores.size > 1 else float("nan")
             rows.append((name, p, len(mine), scores.mean(), std, steps / seconds, usage))
         print(f"{name}: {steps} steps in {seconds:.0f} s", flush=True)
-    print(f"\n{'agent':<13} {'psi':>5} {'trials':>6} {'score':>9} {'std':>8} {'steps/s (batch)':>16}  options")
+    print(
+        f"\n{'agent':<13} {'psi':>5} {'trials':>6} {'score':>9} {'std':>8} {'steps/s (batch)':>16}  options"
+    )
     for name, p, n, mean, std, rate, usage in rows:
         print(f"{name:<13} {p:>5g} {n:>6d} {mean:>9.1f} {std:>8.1f} {rate:>16.0f}  {usage}")
 

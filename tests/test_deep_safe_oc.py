@@ -403,6 +403,24 @@ def test_option_state_resets_at_episode_starts():
     assert fired.any() and not fired[~carried].any()
 
 
+def test_saturated_terminations_and_a_dominant_option_are_logged_once_per_trial(caplog):
+    config = dataclasses.replace(TINY, total_steps=256, initial_beta=0.001, termination_learning_rate=0.0)
+    with caplog.at_level("WARNING", logger="safevar"):
+        result = train(config)
+    saturated = [r for r in caplog.records if "terminations saturate" in r.getMessage()]
+    assert len(saturated) == 1 and "iteration 1" in saturated[0].getMessage()  # once, not every iteration
+    assert np.all(result.metrics["beta_option_0"] < 0.01)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="safevar"):
+        train(dataclasses.replace(TINY, total_steps=256))  # beta 0.5, options shared evenly: nothing to say
+    assert not caplog.records
+    state = safe_oc._Trials([TINY], (3,), gym.spaces.Box(-1.0, 1.0, (1,)))
+    with caplog.at_level("WARNING", logger="safevar"):
+        for _ in range(2):
+            safe_oc._warn(state, 0, {"usage_option_0": 0.03, "usage_option_1": 0.97}, 0.5)
+    assert [r.getMessage().split(": ", 1)[1] for r in caplog.records] == ["option 1 takes 97% of the steps"]
+
+
 # --------------------------------------------------------------------------------------------------- config
 @pytest.mark.parametrize(
     ("changes", "message"),
