@@ -303,15 +303,12 @@ def test_critics_approach_the_exact_values_of_fixed_options():
     nets = Networks(config, [0], (S,), gym.spaces.Discrete(4))
     nets.load_trial_state(0, {n: {k.split(".", 1)[1]: v for k, v in result.parameters.items()
                                   if k.startswith(n + ".")} for n in nets.names})  # fmt: skip
-    with torch.no_grad():
-        heads, q_net, sigma_net = nets.evaluate(torch.eye(S)[None])
-    pi = heads.intra[0].softmax(-1).numpy().astype(float)
-    beta = heads.beta[0].numpy().astype(float)
-    mu = heads.mu_logits[0].softmax(-1).numpy().astype(float)
+    tables = safe_oc.tabular_options(nets, np.eye(S))
+    pi, beta, mu = tables["intra_policy"], tables["termination"], tables["option_policy"]
     assert abs(beta.mean() - 0.3) < 0.02  # the options stayed as initialised
     q, sigma, var_g = exact_option_critics(model, pi, beta, mu, config.gamma, config.gamma**2)
     live = ~model.terminal
-    q_learned, sigma_learned = q_net[0].numpy()[live], sigma_net[0].numpy()[live]
+    q_learned, sigma_learned = tables["q"][live], tables["sigma"][live]
     # measured: Q within 6% of its largest value (19% of its own at worst), sigma within 6% rms (9% at worst)
     assert np.abs(q_learned - q[live]).max() < 0.1 * np.abs(q[live]).max(), (q_learned, q[live])
     assert np.all(np.abs(q_learned - q[live]) < 0.3 * np.abs(q[live])), (q_learned, q[live])

@@ -136,6 +136,7 @@ __all__ = [
     "option_advantages",
     "option_targets",
     "policy_from_checkpoint",
+    "tabular_options",
     "train",
     "train_batch",
 ]
@@ -1358,3 +1359,30 @@ def evaluate(
     finally:
         envs.close()
     return np.asarray(returns)
+
+
+def tabular_options(
+    nets: Networks, observations: np.ndarray, rms: RunningMeanStd | None = None, clip_obs: float = 10.0
+) -> dict[str, np.ndarray]:
+    """The options (and critics) of trial 0 of ``nets`` as tables over the states of a tabular model.
+
+    ``observations [S, *obs_shape]``: the raw observation of each tabular state (a one-hot vector, or the state's
+    image), normalised with ``rms`` as in training. Returns ``intra_policy [S, W, A]`` (Discrete actions only),
+    ``termination [S, W]``, ``option_policy [S, W]``, ``q [S, W]`` and ``sigma [S, W]`` in float64, ready for
+    :func:`safevar.tabular.option_model.option_model` and :mod:`safevar.exact`: the learned options evaluated
+    exactly.
+    """
+    if nets.agent.continuous:
+        raise ValueError("tabular options need a Discrete action space")
+    x = normalise_obs(np.asarray(observations, np.float64)[None], rms, clip_obs)
+    with torch.no_grad():
+        heads, q, sigma = nets.evaluate(pad_rows(torch.from_numpy(x)))
+    n = len(observations)
+    as64 = lambda t: t[0, :n].numpy().astype(np.float64)  # noqa: E731
+    return {
+        "intra_policy": _softmax(as64(heads.intra)),
+        "termination": as64(heads.beta),
+        "option_policy": _softmax(as64(heads.mu_logits)),
+        "q": as64(q),
+        "sigma": as64(sigma),
+    }
