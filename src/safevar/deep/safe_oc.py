@@ -1073,7 +1073,7 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
     state = part.state
     config = state.configs[0]
     nets = state.nets
-    k_trials, n_envs, steps, W = state.k, state.e, config.num_steps, state.w
+    k_trials, n_envs, steps = state.k, state.e, config.num_steps
     rows = steps * n_envs
     obs_shape = state.obs_raw.shape[2:]
     flat_obs = torch.from_numpy(rollout["obs"].reshape(k_trials, rows, *obs_shape))
@@ -1101,9 +1101,8 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
             final = (numpy64(f_q, rows), numpy64(f_sigma, rows), numpy64(f_heads.beta, rows),
                      _softmax(numpy64(f_heads.mu_logits, rows)))  # fmt: skip
 
-    def time_major(
-        x: np.ndarray, length: int = steps
-    ) -> np.ndarray:  # [K, length * E, ...] -> [length, K, E, ...]
+    # [K, length * E, ...] -> [length, K, E, ...]
+    def time_major(x: np.ndarray, length: int = steps) -> np.ndarray:
         return np.moveaxis(x.reshape(k_trials, length, n_envs, *x.shape[2:]), 1, 0)
 
     q_t, sigma_t, beta_t, mu_t = (time_major(a, steps + 1) for a in (q_all, sigma_all, beta_all, mu_all))
@@ -1141,32 +1140,40 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         option_weight=trial_major(heads_t["option_weight"]),
     )  # fmt: skip
     stats = _update(config, state, rollout["lrs"], data)
-    # Diagnostics of the rollout's options (per trial).
-    q_targets = np.moveaxis(targets["q_targets"], 1, 0)
-    sigma_targets = np.moveaxis(targets["sigma_targets"], 1, 0)
-    old_sigma = np.moveaxis(pick(sigma_t[:-1]), 1, 0)
-    entered_beta = np.take_along_axis(beta_t[:-1], previous[..., None], -1)[..., 0]  # [T, K, E]
-    opts, carried_k = rollout["options"], rollout["carried"]
-    activations = (~carried_k).sum((1, 2)) + rollout["fired"].sum((1, 2))
-    stats["explained_variance_value"] = np.array(
-        [explained_variance(np.moveaxis(old_q, 1, 0)[k], q_targets[k]) for k in range(k_trials)]
-    )
-    stats["explained_variance_sigma"] = np.array(
-        [explained_variance(old_sigma[k], sigma_targets[k]) if nets.sigma is not None else float("nan")
-         for k in range(k_trials)]
-    )  # fmt: skip
-    stats["option_policy_entropy"] = -(mu_t[:-1] * np.log(np.maximum(mu_t[:-1], 1e-300))).sum(-1).mean((0, 2))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        stats["termination_rate"] = rollout["fired"].sum((1, 2)) / carried_k.sum((1, 2))
-        stats["mean_option_duration"] = np.where(activations > 0, rows / np.maximum(activations, 1), np.nan)
-        for w in range(W):
-            stats[f"usage_option_{w}"] = (opts == w).mean((1, 2))
-            entered = carried & (previous == w)  # [T, K, E]
-            stats[f"beta_option_{w}"] = (entered_beta * entered).sum((0, 2)) / entered.sum((0, 2))
-    stats["mean_beta"] = np.where(
-        carried.any((0, 2)), (entered_beta * carried).sum((0, 2)) / np.maximum(carried.sum((0, 2)), 1), np.nan
-    )
-    return stats
+    explained = {
+        "explained_variance_value": (old_q, targets["q_targets"]),
+        "explained_variance_sigma": (pick(sigma_t[:-1]), targets["sigma_targets"]),
+    }
+    for name, (old, target) in explained.items():
+        old, target = np.moveaxis(old, 1, 0), np.moveaxis(target, 1, 0)  # [K, T, E]
+        stats[name] = np.array([explained_variance(old[k], target[k]) for k in range(k_trials)])
+    if nets.sigma is None:
+        stats["explained_variance_sigma"][:] = np.nan
+    return {**stats, **option_diagnostics(rollout, beta_t[:-1], mu_t[:-1])}
+
+
+def option_diagnostics(rollout: dict[str, Any], beta: np.ndarray, mu: np.ndarray) -> dict[str, np.ndarray]:
+    """Per trial ``[K]``: each option's share of the steps, its mean beta at the states it entered, the rate at
+    which terminations fired, the mean option duration (steps per activation: an episode start or a fired
+    termination), the entropy of mu over the rollout's states, and the mean beta (for the saturation warning).
+
+    ``beta, mu``: ``[T, K, E, W]`` at the rollout's states; the rest from the rollout (``[K, T, E]``).
+    """
+    options, previous, carried, fired = (rollout[n] for n in ("options", "previous", "carried", "fired"))
+    beta = np.moveaxis(beta, 0, 1)  # [K, T, E, W]
+    entered_beta = np.take_along_axis(beta, previous[..., None], -1)[..., 0]  # beta(s_t, w_{t-1})
+    rows = options[0].size
+    activations = (~carried).sum((1, 2)) + fired.sum((1, 2))
+    out = {"option_policy_entropy": -(mu * np.log(np.maximum(mu, 1e-300))).sum(-1).mean((0, 2))}
+    with np.errstate(invalid="ignore", divide="ignore"):  # NaN where nothing was entered
+        out["termination_rate"] = fired.sum((1, 2)) / carried.sum((1, 2))
+        out["mean_option_duration"] = np.where(activations > 0, rows / np.maximum(activations, 1), np.nan)
+        out["mean_beta"] = (entered_beta * carried).sum((1, 2)) / carried.sum((1, 2))
+        for w in range(beta.shape[-1]):
+            out[f"usage_option_{w}"] = (options == w).mean((1, 2))
+            entered = carried & (previous == w)
+            out[f"beta_option_{w}"] = (entered_beta * entered).sum((1, 2)) / entered.sum((1, 2))
+    return out
 
 
 def _update(config: Config, state: _Trials, lrs: list[float], data: Minibatch) -> dict[str, np.ndarray]:
