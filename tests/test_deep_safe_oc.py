@@ -371,6 +371,21 @@ def test_killed_batch_resumes_to_the_same_numbers_and_checkpoints_evaluate(tmp_p
         load_checkpoint(dirs[1] / CHECKPOINT_NAME)
 
 
+def test_a_kill_between_two_trials_writes_is_caught_up(tmp_path):
+    configs = [
+        dataclasses.replace(TINY, env="CartPole-v1", psi=0.2, seed=seed, total_steps=384) for seed in (1, 2)
+    ]
+    whole = train_batch(configs)
+    dirs = [tmp_path / f"trial-{k}" for k in range(2)]
+    train_batch(configs, run_dirs=dirs, max_iterations=1)
+    stale = (dirs[1] / CHECKPOINT_NAME).read_bytes()
+    train_batch(configs, run_dirs=dirs, resume=True, max_iterations=1)  # both at iteration 2 now
+    (dirs[1] / CHECKPOINT_NAME).write_bytes(stale)  # as if killed after writing trial 0 only
+    assert [load_checkpoint(d / CHECKPOINT_NAME)["iteration"] for d in dirs] == [2, 1]
+    for a, b in zip(whole, train_batch(configs, run_dirs=dirs, resume=True), strict=True):
+        assert_same_run(a, b)
+
+
 def test_box_action_mujoco_and_one_hot_four_rooms_smoke():
     mujoco = train(dataclasses.replace(TINY, env="InvertedPendulum-v5", psi=(0.0, 0.2), total_steps=384))
     assert mujoco.metrics["global_step"][-1] == 384 and mujoco.episode_returns.size > 0  # it terminates
