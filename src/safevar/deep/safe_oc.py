@@ -63,7 +63,10 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
   v))`` with ``X = Q - psi_w' sigma`` (the all-options form; the baseline does not change the gradient),
   ``c = beta(s_t, w_{t-1})`` where the running option may terminate and ``c = 1`` at an episode start (where mu is
   always consulted); with ``norm_adv`` the advantages ``X - baseline`` are divided by their per-minibatch std;
-  plus ``option_ent_coef`` times the entropy of ``mu``;
+  plus ``option_ent_coef`` times the entropy of ``mu`` (default 0.1, PPOC's weight; measured at 0.01 on Four Rooms
+  one-hot, ``benchmarks/deep_safe_oc_four_rooms.py``: mu's entropy fell from 1.39 to 0.29 in 20k steps, and in one
+  of four psi = 0.5 trials one option took every step and the agent stopped reaching the goal; at 0.1 that trial
+  learned, and a psi = 0 trial with it too);
 * critics: ``Q`` as PPO's value loss (clipped with ``clip_vloss``), sigma a plain squared error.
 
 ``psi`` is one number or one value per option (``psi_w``, the paper's future work): ``psi_w`` weighs sigma
@@ -183,7 +186,9 @@ class Config:
     clip_coef: float = arg(0.2, "surrogate clipping coefficient")
     clip_vloss: bool = arg(True, "clip the Q loss around the old values (as in CleanRL)")
     ent_coef: float = arg(0.0, "entropy bonus of the running option's intra-option policy")
-    option_ent_coef: float = arg(0.01, "entropy bonus of the policy over options mu")
+    option_ent_coef: float = arg(
+        0.1, "entropy bonus of the policy over options mu (PPOC's 0.1; at 0.01 mu collapsed onto one option)"
+    )
     deliberation_cost: float = arg(
         0.0, "deliberation cost >= 0: a margin in the termination gradient (eq. 6)"
     )
