@@ -66,7 +66,7 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
   plus ``option_ent_coef`` times the entropy of ``mu`` (default 0.1, PPOC's weight; measured at 0.01 on Four Rooms
   one-hot, ``benchmarks/deep_safe_oc_four_rooms.py``: mu's entropy fell from 1.39 to 0.29 in 20k steps, and in one
   of four psi = 0.5 trials one option took every step and the agent stopped reaching the goal; at 0.1 that trial
-  learned, and a psi = 0 trial with it too);
+  learned, 20.8 steps an episode, as did a psi = 0 trial beside it);
 * critics: ``Q`` as PPO's value loss (clipped with ``clip_vloss``), sigma a plain squared error.
 
 ``psi`` is one number or one value per option (``psi_w``, the paper's future work): ``psi_w`` weighs sigma
@@ -80,7 +80,8 @@ Normalisation, reproducibility, resume: as Safe PPO (see :mod:`safevar.deep.safe
 return statistics per trial (psi is in normalised-reward units by default), per-trial random generators (network
 init from ``torch.Generator().manual_seed(seed)``; actions, terminations and option draws from one
 ``numpy.random.SeedSequence(seed)`` stream, minibatch order from another), per-trial envs seeded ``seed + i``; trial
-k of a batch gives the numbers of the same trial alone, bit for bit, with ``torch_threads=1``. Checkpoints hold
+k of a batch gives the numbers of the same trial alone, bit for bit, with ``torch_threads=1`` (for that the rollout
+pads each step's ``K x num_envs`` rows to a multiple of 64, :func:`safevar.deep.networks.pad_rows`). Checkpoints hold
 every network, Adam moment, normaliser, random state, each env's running option and episode counters and the env
 snapshots, so ``resume=True`` finishes with the uninterrupted numbers (for environments whose state
 :mod:`.envs` can snapshot; others restart their episodes on resume).
