@@ -81,7 +81,7 @@ return statistics per trial (psi is in normalised-reward units by default), per-
 init from ``torch.Generator().manual_seed(seed)``; actions, terminations and option draws from one
 ``numpy.random.SeedSequence(seed)`` stream, minibatch order from another), per-trial envs seeded ``seed + i``; trial
 k of a batch gives the numbers of the same trial alone, bit for bit, with ``torch_threads=1`` (for that the rollout
-pads each step's ``K x num_envs`` rows to a multiple of 64, :func:`safevar.deep.networks.pad_rows`). Checkpoints hold
+pads each trial's ``num_envs`` rows of a step to a multiple of 64, :func:`safevar.deep.networks.pad_rows`). Checkpoints hold
 every network, Adam moment, normaliser, random state, each env's running option and episode counters and the env
 snapshots, so ``resume=True`` finishes with the uninterrupted numbers (for environments whose state
 :mod:`.envs` can snapshot; others restart their episodes on resume).
