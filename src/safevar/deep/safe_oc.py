@@ -9,7 +9,10 @@ line is :mod:`safevar.experiments.deep_safe_oc_run` (``safevar train deep-safe-o
 
 The agent
 ---------
-``W = options`` options. One torso (``torso``: ``"mlp"``, two tanh layers) carries the option heads:
+``W = options`` options. One torso (``torso``, :func:`safevar.deep.torsos.make_torso`: ``"mlp"``, two tanh layers;
+``"minatar"``, MinAtar's reference 3 x 3 convolution and 128 units; ``"nature"``, the Nature DQN CNN, input / 255;
+``"auto"``, the default, picks by :func:`torso_kind`: ``nature`` for ``ALE/`` ids, ``minatar`` for any other image
+observation ``[C, H, W]`` (the MinAtar games, Four Rooms pixels), ``mlp`` otherwise) carries the option heads:
 
 * intra-option policies ``pi_w(a | s)``: for a Box action space a Gaussian per option (state-dependent mean, a
   state-independent log-std per option, as Safe PPO's policy); for a Discrete one a softmax per option;
@@ -77,7 +80,10 @@ One option that never terminates is PPO: with ``W = 1``, ``mu = 1``, ``U(s', w) 
 update (checked against an independently written PPO objective in the tests).
 
 Normalisation, reproducibility, resume: as Safe PPO (see :mod:`safevar.deep.safe_ppo`): running observation and
-return statistics per trial (psi is in normalised-reward units by default), per-trial random generators (network
+return statistics per trial (psi is in normalised-reward units by default; observations are normalised by default
+only under the ``mlp`` torso, :func:`normalises_obs`: images go to the convolutions as they are, as in MinAtar's and
+the Nature DQN's reference agents, and ``norm_obs=true`` with the ``nature`` torso is refused, since that torso
+divides its input by 255), per-trial random generators (network
 init from ``torch.Generator().manual_seed(seed)``; actions, terminations and option draws from one
 ``numpy.random.SeedSequence(seed)`` stream, minibatch order from another), per-trial envs seeded ``seed + i``; trial
 k of a batch gives the numbers of the same trial alone, bit for bit, with ``torch_threads=1`` (for that the rollout
@@ -110,10 +116,11 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict, config_to_dict
-from safevar.deep import batch
+from safevar.deep import batch, torsos
 from safevar.deep import checkpoint as ckpt_io
+from safevar.deep import envs as deep_envs
 from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
-from safevar.deep.envs import get_snapshots, make_env, set_snapshots, trial_seeds
+from safevar.deep.envs import get_snapshots, is_ale_id, set_snapshots, trial_seeds
 from safevar.deep.evaluation import episode_quotas
 from safevar.deep.networks import (
     BatchedAdam,
@@ -137,10 +144,12 @@ __all__ = [
     "make_torso",
     "make_vector_env",
     "metric_names",
+    "normalises_obs",
     "option_advantages",
     "option_targets",
     "policy_from_checkpoint",
     "tabular_options",
+    "torso_kind",
     "train",
     "train_batch",
 ]
@@ -148,7 +157,7 @@ __all__ = [
 CHECKPOINT_FORMAT = "safevar.deep_safe_oc"
 CHECKPOINT_VERSION = 1
 SCORE_WINDOW = 100  # the score is the mean return of the last 100 training episodes
-TORSOS = ("mlp",)
+TORSOS = torsos.TORSO_KINDS  # ("mlp", "minatar", "nature"); "auto" picks one by torso_kind
 USAGE_WARNING = 0.95  # one option above this share of an iteration's steps is logged
 BETA_SATURATION = 0.01  # mean termination probability below this or above 1 minus it is logged
 
@@ -159,9 +168,15 @@ log = logging.getLogger("safevar")
 @dataclasses.dataclass(frozen=True)
 class Config:
     env: str = arg(
-        "HalfCheetah-v5", "Gymnasium environment id: a Box observation space, a Box or Discrete action space"
+        "HalfCheetah-v5",
+        "Gymnasium environment id: a Box observation space (a vector, or an image [C, H, W]), a Box or Discrete "
+        "action space; ALE/<Game>-v5 gets the Atari pipeline",
     )
-    torso: str = arg("mlp", "network torso under the heads: mlp (two tanh layers)")
+    torso: str = arg(
+        "auto",
+        "network torso under the heads: mlp (two tanh layers), minatar (3x3 conv, 128), nature (Nature DQN CNN, "
+        "input / 255), or auto: nature for ALE ids, minatar for other image observations, mlp otherwise",
+    )
     total_steps: int = arg(1_000_000, "environment steps to train for, summed over the parallel envs")
     options: int = arg(4, "number of options")
     psi: float | tuple[float, ...] = arg(
@@ -205,7 +220,11 @@ class Config:
     learn_options: bool = arg(
         True, "train the option heads; false holds the initial options fixed and trains only the critics"
     )
-    norm_obs: bool = arg(True, "normalise observations with running statistics (saved in the checkpoint)")
+    norm_obs: bool | None = arg(
+        None,
+        "normalise observations with running statistics (saved in the checkpoint); unset: on under the mlp "
+        "torso, off under the image torsos (true is refused with nature, which divides its input by 255)",
+    )
     reward_scale: float = arg(1.0, "multiply every reward by this before any normalisation")
     norm_reward: bool = arg(True, "scale rewards by the running std of the discounted return")
     clip_obs: float = arg(10.0, "clip normalised observations to [-clip_obs, clip_obs]")
@@ -216,7 +235,16 @@ class Config:
 
     def __post_init__(self) -> None:
         check(bool(self.env), "env must not be empty")
-        check(self.torso in TORSOS, f"torso must be one of {', '.join(TORSOS)}, got {self.torso!r}")
+        check(
+            self.torso == "auto" or self.torso in TORSOS,
+            f"torso must be one of auto, {', '.join(TORSOS)}, got {self.torso!r}",
+        )
+        check(
+            not (
+                self.norm_obs and (self.torso == "nature" or (self.torso == "auto" and is_ale_id(self.env)))
+            ),
+            "norm_obs=true with the nature torso: it divides its uint8 input by 255, so leave norm_obs unset",
+        )
         check(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
         check(self.options >= 1, f"options must be >= 1, got {self.options}")
         psi = self.psi if isinstance(self.psi, tuple) else (self.psi,)
@@ -332,62 +360,61 @@ class Result:
 
 
 def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
-    """``num_envs`` copies of the config's env (same-step autoreset, :func:`safevar.deep.envs.make_env`'s
-    snapshots); the action space must be Box or Discrete and the observation space a Box."""
+    """``num_envs`` copies of the config's env: :func:`safevar.deep.envs.make_vector_env` (same-step autoreset,
+    :func:`safevar.deep.envs.make_env`'s snapshots and ALE pipeline) with Box or Discrete actions allowed; the
+    observation space must be a Box."""
     n = config.num_envs if num_envs is None else num_envs
-    fns = [functools.partial(make_env, config.env, config.max_episode_steps) for _ in range(n)]
-    cls = gym.vector.AsyncVectorEnv if config.async_envs else gym.vector.SyncVectorEnv
-    try:
-        envs = cls(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    except gym.error.Error as exc:
-        raise ValueError(f"cannot make environment {config.env!r}: {exc}") from None
-    if not isinstance(envs.single_action_space, gym.spaces.Box | gym.spaces.Discrete):
-        envs.close()
-        raise ValueError(
-            f"{config.env} has a {type(envs.single_action_space).__name__} action space; "
-            "deep Safe OC needs Box or Discrete"
-        )
-    if not isinstance(envs.single_observation_space, gym.spaces.Box):
-        envs.close()
-        raise ValueError(f"{config.env} has a non-Box observation space; deep Safe OC needs a Box")
-    return envs
+    return deep_envs.make_vector_env(
+        config.env, n, max_episode_steps=config.max_episode_steps, async_envs=config.async_envs,
+        agent="deep Safe OC", discrete_actions=True,
+    )  # fmt: skip
 
 
-# --------------------------------------------------------------------------------------------------- networks
-class MLPTorso(nn.Module):
-    """Two tanh layers (orthogonal init, gain sqrt 2) over the flattened observation: ``[K, n, *obs] -> [K, n, F]``."""
+def torso_kind(config: Config, obs_shape: tuple[int, ...]) -> str:
+    """The torso a config builds for observations of ``obs_shape``: ``config.torso`` unless it is ``"auto"``;
+    ``"auto"`` gives ``"nature"`` for an ``ALE/`` id, ``"minatar"`` for any other image ``[C, H, W]`` (MinAtar's
+    ``[C, 10, 10]``, Four Rooms pixels' ``[3, 13, 13]``) and ``"mlp"`` for everything else."""
+    if config.torso != "auto":
+        return config.torso
+    if is_ale_id(config.env):
+        return "nature"
+    return "minatar" if len(obs_shape) == 3 else "mlp"
 
-    def __init__(
-        self, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...], hidden: int
-    ) -> None:
+
+def normalises_obs(config: Config, obs_shape: tuple[int, ...]) -> bool:
+    """Whether observations go through running mean/std statistics: ``config.norm_obs`` if set, otherwise only
+    under the ``mlp`` torso (the image torsos read the raw pixels, as their reference agents do)."""
+    if config.norm_obs is not None:
+        return config.norm_obs
+    return torso_kind(config, obs_shape) == "mlp"
+
+
+class Torso(nn.Module):
+    """A torso of :func:`safevar.deep.torsos.make_torso` for K trials, ``[K, n, *obs] -> [K, n, F]`` (its
+    ``features``). Its layers sit in ``body``; the ``mlp`` torso's flatten is done here, outside ``body``, so that
+    its parameters keep the names of the checkpoints written before the shared torsos (``body.0``, ``body.2``)."""
+
+    def __init__(self, kind: str, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...],
+                 hidden: int) -> None:  # fmt: skip
         super().__init__()
-        trials, n_in = len(generators), int(np.prod(obs_shape))
-        self.obs_dims = len(obs_shape)
-        layers = [
-            BatchedLinear(trials, n_in, hidden),
-            nn.Tanh(),
-            BatchedLinear(trials, hidden, hidden),
-            nn.Tanh(),
-        ]
-        for layer in layers[::2]:
-            orthogonal_init(layer, math.sqrt(2), generators)
-        self.body = nn.Sequential(*layers)
-        self.features = hidden
+        shared = torsos.make_torso(kind, generators, obs_shape, hidden)
+        layers = list(shared)
+        self.flatten = isinstance(layers[0], torsos.Flatten)
+        self.body = nn.Sequential(*layers[1:] if self.flatten else layers)
+        self.features = shared.features
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.body(obs.flatten(2) if self.obs_dims != 1 else obs)
+        return self.body(obs.flatten(2) if self.flatten else obs)
 
 
 def make_torso(
     kind: str, generators: Sequence[torch.Generator], obs_shape: tuple[int, ...], hidden: int = 64
 ) -> nn.Module:
-    """A torso of K trials mapping ``[K, rows, *obs_shape]`` floats to ``[K, rows, features]`` (its ``features``).
-
-    Only ``"mlp"`` here; the shared torso module of the pixel agents has the same signature.
-    """
-    if kind == "mlp":
-        return MLPTorso(generators, tuple(obs_shape), hidden)
-    raise ValueError(f"unknown torso {kind!r}; choose from {', '.join(TORSOS)}")
+    """A torso of K trials mapping ``[K, rows, *obs_shape]`` floats to ``[K, rows, features]`` (its ``features``):
+    :func:`safevar.deep.torsos.make_torso`'s ``kind`` (:data:`TORSOS`), as a :class:`Torso`."""
+    if kind not in TORSOS:
+        raise ValueError(f"unknown torso {kind!r}; choose from {', '.join(TORSOS)}")
+    return Torso(kind, generators, tuple(obs_shape), hidden)
 
 
 def _head(generators: Sequence[torch.Generator], n_in: int, n_out: int, gain: float) -> BatchedLinear:
@@ -412,15 +439,14 @@ class Agent(nn.Module):
         super().__init__()
         W, hidden = config.options, config.hidden_size
         self.options, self.n_actions, self.continuous = W, n_actions, continuous
-        self.torso = make_torso(config.torso, generators, obs_shape, hidden)
+        kind = torso_kind(config, obs_shape)
+        self.torso = make_torso(kind, generators, obs_shape, hidden)
         features = self.torso.features
         self.intra = _head(generators, features, W * n_actions, 0.01)
         if continuous:
             self.actor_logstd = nn.Parameter(torch.zeros(len(generators), W, n_actions))
         self.mu = _head(generators, features, W, 0.01)
-        self.critic_torso = (
-            None if config.shared_torso else make_torso(config.torso, generators, obs_shape, hidden)
-        )
+        self.critic_torso = None if config.shared_torso else make_torso(kind, generators, obs_shape, hidden)
         self.q_head = _head(generators, features, W, 1.0)
 
     def option_heads(self, features: torch.Tensor, termination: Termination) -> Heads:
@@ -475,7 +501,8 @@ class VarianceCritic(nn.Module):
                  features: int) -> None:  # fmt: skip
         super().__init__()
         shared = config.shared_torso
-        self.torso = None if shared else make_torso(config.torso, generators, obs_shape, config.hidden_size)
+        kind = torso_kind(config, obs_shape)
+        self.torso = None if shared else make_torso(kind, generators, obs_shape, config.hidden_size)
         self.head = _head(generators, features if shared else self.torso.features, config.options, 1.0)
 
     def forward(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
@@ -719,7 +746,7 @@ class _Trials:
             self.act_rngs.append(np.random.default_rng(act_seed))
             self.minibatch_rngs.append(np.random.default_rng(minibatch_seed))
         self.psi = np.stack([c.psi_per_option for c in configs])  # [K, W]
-        self.obs_rms = RunningMeanStd(self.k, obs_shape) if config.norm_obs else None
+        self.obs_rms = RunningMeanStd(self.k, obs_shape) if normalises_obs(config, obs_shape) else None
         self.return_rms = RunningMeanStd(self.k, ()) if config.norm_reward else None
         self.discounted_return = np.zeros((self.k, self.e))
         self.episode_return = np.zeros((self.k, self.e))
@@ -1305,7 +1332,7 @@ def policy_from_checkpoint(ckpt: dict[str, Any]) -> tuple[Config, Networks, Runn
         nets = Networks(config, [0], obs_shape, space)
         nets.load_trial_state(0, ckpt["networks"])
         rms = None
-        if config.norm_obs:
+        if normalises_obs(config, obs_shape):
             rms = RunningMeanStd(1, obs_shape)
             rms.load_trial_state(0, ckpt["obs_rms"])
     except (KeyError, RuntimeError, TypeError, AttributeError) as exc:

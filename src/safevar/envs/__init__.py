@@ -17,18 +17,29 @@ from safevar.envs.minatar import MinAtarEnv
 from safevar.envs.model import SparseModel, TabularModel, from_toy_text, make_model
 
 ENV_ID = "safevar/FourRooms-v0"
+# The same map and time limit seen as one-hot vectors [S] or as images [3, rows, cols] (walls, agent, goal), for deep
+# agents given only an id: gymnasium.make(ENV_ID, obs_mode=...) with the mode preset.
+OBS_MODE_IDS = {"onehot": "safevar/FourRoomsOneHot-v0", "pixels": "safevar/FourRoomsPixels-v0"}
 POINT_MASS_ENV_ID = "safevar/FrozenPointMass-v0"
 MINATAR_IDS = {f"safevar/MinAtar-{name}-v1": game for name, game in MINATAR_GAMES.items()}
 
 
 def register_envs() -> None:
-    """Register ``safevar/FourRooms-v0``, ``safevar/FrozenPointMass-v0`` and ``safevar/MinAtar-<Game>-v1`` with
-    Gymnasium (idempotent; runs on ``import safevar``; the MinAtar ids need the ``minatar`` package only when
-    made)."""
+    """Register ``safevar/FourRooms-v0`` (with ``safevar/FourRoomsOneHot-v0`` and ``safevar/FourRoomsPixels-v0``,
+    its ``obs_mode`` preset), ``safevar/FrozenPointMass-v0`` and ``safevar/MinAtar-<Game>-v1`` with Gymnasium
+    (idempotent; runs on ``import safevar``; the MinAtar ids need the ``minatar`` package only when made)."""
     import gymnasium as gym
 
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="safevar.envs.four_rooms:FourRoomsEnv", max_episode_steps=500)
+    for obs_mode, env_id in OBS_MODE_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="safevar.envs.four_rooms:FourRoomsEnv",
+                kwargs={"obs_mode": obs_mode},
+                max_episode_steps=500,
+            )
     if POINT_MASS_ENV_ID not in gym.registry:
         gym.register(
             id=POINT_MASS_ENV_ID,
@@ -53,6 +64,7 @@ __all__ = [
     "MINATAR_IDS",
     "MinAtarEnv",
     "OBS_MODES",
+    "OBS_MODE_IDS",
     "POINT_MASS_ENV_ID",
     "SparseModel",
     "TabularModel",
