@@ -83,14 +83,14 @@ Normalisation, reproducibility, resume: as Safe PPO (see :mod:`safevar.deep.safe
 return statistics per trial (psi is in normalised-reward units by default; observations are normalised by default
 only under the ``mlp`` torso, :func:`normalises_obs`: images go to the convolutions as they are, as in MinAtar's and
 the Nature DQN's reference agents, and ``norm_obs=true`` with the ``nature`` torso is refused, since that torso
-divides its input by 255), per-trial random generators (network
-init from ``torch.Generator().manual_seed(seed)``; actions, terminations and option draws from one
-``numpy.random.SeedSequence(seed)`` stream, minibatch order from another), per-trial envs seeded ``seed + i``; trial
-k of a batch gives the numbers of the same trial alone, bit for bit, with ``torch_threads=1`` (for that the rollout
-pads each trial's ``num_envs`` rows of a step to a multiple of 64, :func:`safevar.deep.networks.pad_rows`).
-Checkpoints hold every network, Adam moment, normaliser, random state, each env's running option and episode
-counters and the env snapshots, so ``resume=True`` finishes with the uninterrupted numbers (for environments whose
-state :mod:`.envs` can snapshot; others restart their episodes on resume).
+divides its input by 255), per-trial random generators (network init from ``torch.Generator().manual_seed(seed)``;
+actions, terminations and option draws from one ``numpy.random.SeedSequence(seed)`` stream, minibatch order from
+another), per-trial envs seeded ``seed + i``; trial k of a batch gives the numbers of the same trial alone, bit for
+bit, with ``torch_threads=1`` (for that the rollout pads each trial's ``num_envs`` rows of a step to a multiple of
+64, :func:`safevar.deep.networks.pad_rows`). Checkpoints hold every network, Adam moment, normaliser, random state,
+each env's running option and episode counters and the env snapshots, so ``resume=True`` finishes with the
+uninterrupted numbers (for environments whose state :mod:`.envs` can snapshot; others restart their episodes on
+resume).
 
 Diagnostics per iteration (``metrics.csv``, TensorBoard): each option's share of the steps (``usage_option_<w>``),
 the mean option duration (steps per option activation; an activation is an episode start or a fired termination),
