@@ -195,9 +195,8 @@ def test_four_rooms_pixels_options_evaluated_exactly_match_a_simulation_on_the_i
     tables = safe_oc.tabular_options(nets, images)
     pi, beta, mu = tables["intra_policy"], tables["termination"], tables["option_policy"]
     assert pi.shape == (model.n_states, 2, 4) and beta.shape == mu.shape == (model.n_states, 2)
-    assert (
-        pi.max(-1).mean() > 0.9 and 0.05 < beta.mean() < 0.95
-    )  # near-deterministic, state-dependent options
+    # near-deterministic intra-option policies; terminations neither always nor never
+    assert pi.max(-1).mean() > 0.9 and 0.05 < beta.mean() < 0.95
     assert np.all(tables["sigma"] >= 0)
     # the env's own images are the canonical ones of their states, and the tables read them as the env shows them
     env = gym.make(env_id)
