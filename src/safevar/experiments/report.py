@@ -196,7 +196,7 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS, mv_lambda:
     """Write ``out/report.md`` and ``out/report/*.png``; return the path of report.md."""
     sections = [e for d in dirs for e in load_experiments(d)]
     figures = out / "report"
-    lines = ["# Report", "", f"Runs: {', '.join(str(d) for d in dirs)}. Intervals are 95% percentile bootstrap "
+    lines = ["# Report", "", f"Runs: {', '.join(str(d) for d in dirs)}. Intervals are 95% bias-corrected percentile bootstrap "
              f"intervals over trials ({reps} resamples, seeded); stds are sample stds (ddof = 1) across trials. "
              f"A point with one trial has no across-trial statistics: they read {ONE_TRIAL}.", ""]  # fmt: skip
     tradeoff: list[tuple[Section, dict[str, dict[str, Any]]]] = []
@@ -324,7 +324,8 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
             ax.annotate(name, (x.value, y.value), textcoords="offset points", xytext=(5, 4), fontsize=7)
             xs.append(x.value)
             ys.append(y.value)
-        ax.plot(xs, ys, color=colour(i), alpha=0.6, label=f"{section.name} ({section.algorithm})")
+        name = section.name if section.name == section.algorithm else f"{section.name} ({section.algorithm})"
+        ax.plot(xs, ys, color=colour(i), alpha=0.6, label=name)
     envs = ", ".join(sorted({section.env for section, _ in sections}))
     ax.set_title(f"Risk against return on {envs}: final policies' test rollouts")
     ax.set_xlabel("within-policy std of the test return (lower is safer)")
