@@ -207,3 +207,50 @@ def test_a_map_of_ones_own_trains_through_a_module_prefixed_id(tmp_path, monkeyp
     result = next((out / ".jobs").rglob("result.npz"))
     assert np.load(result)["test_visits"].shape == (1, 7 * 4, 13 * 4)  # the bridge map, 4 bins per cell
     assert (out / "visitation.png").is_file()
+
+
+def test_a_sweep_keeps_test_returns_of_any_env_when_asked_and_reports_their_risk(tmp_path, capsys):
+    """test_episodes on a non-FrozenPointMass env: each trial's final policy's evaluate() returns, exactly, in the
+    job's arrays and summary, no frozen share, and the report's risk table; a negative value is refused."""
+    from safevar.experiments import sweep
+    from safevar.experiments.jobs import load_result
+
+    text = """
+name = "risk"
+[[experiment]]
+name = "ppo"
+algorithm = "safe-ppo"
+env = "Pendulum-v1"
+trials = 2
+test_episodes = {episodes}
+[experiment.config]
+total_steps = 256
+num_envs = 2
+num_steps = 64
+num_minibatches = 4
+update_epochs = 1
+max_episode_steps = 50
+action_noise = 0.1
+tensorboard = false
+[experiment.grid]
+psi = [0.0, 0.2]
+"""
+    with pytest.raises(ValueError, match="test_episodes must be >= 0"):
+        sweep.parse(text.format(episodes=-1))
+    path = tmp_path / "risk.toml"
+    path.write_text(text.format(episodes=3), encoding="utf-8")
+    out = tmp_path / "swept"
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    (experiment,) = sweep.parse(text.format(episodes=3)).experiments
+    jobs = sweep.plan(experiment, out)
+    arrays = load_result(jobs[1][1])
+    assert arrays["test_returns"].shape == (2, 3) and "test_frozen_fraction" not in arrays
+    trial = jobs[1][0].workdir + "/trial-1"
+    again = safe_ppo.evaluate(safe_ppo.load_checkpoint(f"{trial}/{safe_ppo.CHECKPOINT_NAME}"), 3)
+    np.testing.assert_array_equal(arrays["test_returns"][1], again)
+    row = json.loads((out / "ppo" / "summary.json").read_text())["psi"][1]
+    assert row["test_episodes"] == 3 and "frozen_visit_fraction" not in row
+    assert row["test_return_mean"] == pytest.approx(arrays["test_returns"].mean())
+    capsys.readouterr()
+    assert main(["report", str(out), "--reps", "100", "--mv-lambda", "0.5"]) == 0
+    assert "Risk and return of the final policies (3 test episodes per trial" in (out / "report.md").read_text()

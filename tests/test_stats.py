@@ -129,3 +129,13 @@ def test_risk_return_refuses_bad_input():
         stats.risk_return(np.ones((3, 10)), mv_lambda=-1.0)
     constant = stats.risk_return(np.ones((3, 10)) * np.arange(3)[:, None])
     assert np.isnan(constant.sharpe.value)  # no spread within a policy: no Sharpe ratio
+
+
+def test_an_interval_of_undefined_values_is_nan_not_an_error():
+    """Trials too short to finish an episode have NaN scores: the report then shows no interval, it does not
+    fail inside numpy."""
+    nan = np.full(3, np.nan)
+    for estimate in (stats.std_interval(nan, reps=50), stats.std_ratio(np.arange(3.0), nan, reps=50)):
+        assert np.isnan(estimate.value) and np.isnan(estimate.low) and np.isnan(estimate.high)
+    good = stats.std_interval(np.arange(5.0), reps=50)  # defined values keep a finite interval
+    assert np.isfinite(good.low) and good.low <= good.value <= good.high

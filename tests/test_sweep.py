@@ -310,3 +310,11 @@ def test_a_plan_written_before_a_config_gained_a_field_still_resumes():
     assert sweep._comparable(old) == sweep._comparable(new)
     changed = {"jobs": [{**new["jobs"][0], "config": {**config, "psi": config["psi"] + 1}}]}
     assert sweep._comparable(changed) != sweep._comparable(new)
+    # the same for an experiment option added later (Safe PPO's test_episodes, default 0)
+    ppo = config_to_dict(get("safe-ppo").config_class()())
+    job = {"id": "b", "algorithm": "safe-ppo", "config": ppo, "workdir": "x"}
+    before = {"jobs": [{**job, "options": {"trials": 20}}]}
+    after = {"jobs": [{**job, "options": {"trials": 20, "test_episodes": 0}}]}
+    assert sweep._comparable(before) == sweep._comparable(after)
+    asked = {"jobs": [{**job, "options": {"trials": 20, "test_episodes": 100}}]}
+    assert sweep._comparable(asked) != sweep._comparable(after)

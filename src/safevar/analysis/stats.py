@@ -78,7 +78,10 @@ def _interval(samples: NDArray[np.float64], confidence: float, point: float) -> 
     ``z0 = Phi^-1(fraction of samples below the point estimate)`` and ``z = Phi^-1(1 - (1 - confidence) / 2)``;
     ``z0 = 0`` gives the plain percentile interval."""
     normal = statistics.NormalDist()
+    samples = samples[np.isfinite(samples)]
     n = samples.size
+    if n == 0 or not math.isfinite(point):  # e.g. trials too short to have finished an episode: no interval
+        return float("nan"), float("nan")
     below = (np.count_nonzero(samples < point) + 0.5 * np.count_nonzero(samples == point)) / n
     z0 = normal.inv_cdf(min(max(below, 1 / (n + 1)), n / (n + 1)))
     z = normal.inv_cdf(1 - (1 - confidence) / 2)

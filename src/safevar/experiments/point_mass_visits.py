@@ -72,21 +72,24 @@ def job_arrays(ckpts: list[dict[str, Any]], geometry: Any) -> dict[str, np.ndarr
 
 
 def summary_fields(arrays: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """A point's test figures over its jobs (empty when the jobs have no test arrays)."""
+    """A point's test figures over its jobs (empty when the jobs have no test returns; the frozen share only on
+    FrozenPointMass)."""
     from safevar.analysis.risk import cvar
 
-    if not arrays or "test_visits" not in arrays[0]:
+    if not arrays or "test_returns" not in arrays[0]:
         return {}
-    frozen = np.concatenate([a["test_frozen_fraction"] for a in arrays])
     returns = np.concatenate([a["test_returns"] for a in arrays])
-    return {
-        "test_episodes": int(returns.shape[1]),
-        "frozen_visit_fraction": float(frozen.mean()),
-        "frozen_visit_fraction_trials": frozen.tolist(),
+    fields: dict[str, Any] = {"test_episodes": int(returns.shape[1])}
+    if "test_frozen_fraction" in arrays[0]:
+        frozen = np.concatenate([a["test_frozen_fraction"] for a in arrays])
+        fields["frozen_visit_fraction"] = float(frozen.mean())
+        fields["frozen_visit_fraction_trials"] = frozen.tolist()
+    fields.update({
         "test_return_mean": float(returns.mean()),
         "test_return_std_within": float(np.mean([np.std(r, ddof=1) for r in returns])),
         "test_return_cvar_10": float(np.mean([cvar(r, 0.1) for r in returns])),
-    }
+    })  # fmt: skip
+    return fields
 
 
 def draw(points: list[Any], labels: list[str], env_id: str, path: Any) -> None:

@@ -166,7 +166,7 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
     gives the same numbers; a finished batch is only read."""
     import shutil
 
-    from safevar.deep.safe_ppo import CHECKPOINT_NAME, load_checkpoint, train_batch
+    from safevar.deep.safe_ppo import CHECKPOINT_NAME, evaluate, load_checkpoint, train_batch
 
     configs = [dataclasses.replace(config, seed=config.seed + k) for k in job.trials]
     paths = [workdir / f"trial-{k}" for k in job.trials]
@@ -191,9 +191,14 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
         "final_score": np.array([r["final_score"] for r in runs]),  # [trials]
     }
     geometry = point_mass_visits.point_mass_env(config.env)
+    episodes = int(job.options.get("test_episodes", 0))
     if geometry is not None:  # FrozenPointMass: test rollouts for the heat maps and the frozen share
         ckpts = [load_checkpoint(p / CHECKPOINT_NAME) for p in paths]
         arrays.update(point_mass_visits.job_arrays(ckpts, geometry))
+    elif episodes > 0:  # any other env: the final policies' test returns, as safevar evaluate draws them
+        arrays["test_returns"] = np.stack(
+            [evaluate(load_checkpoint(p / CHECKPOINT_NAME), episodes) for p in paths]
+        )  # [trials, episodes]
     return arrays, ({"resumed_from_step": resumed} if resumed else {})
 
 
@@ -267,6 +272,7 @@ def report_data(point: Point) -> ReportData:
     rollouts, per_trial = None, {}
     if "test_returns" in point.arrays[0]:
         rollouts = np.concatenate([a["test_returns"] for a in point.arrays])
+    if "test_frozen_fraction" in point.arrays[0]:
         per_trial["frozen share of test steps"] = np.concatenate(
             [a["test_frozen_fraction"] for a in point.arrays]
         )
@@ -285,6 +291,8 @@ def check(config: Any, env: str, env_kwargs: dict, options: dict) -> None:
         raise ValueError("safe-ppo takes no env_kwargs (the environment is a Gymnasium id)")
     if options["trials"] < 1:
         raise ValueError(f"trials must be >= 1, got {options['trials']}")
+    if options.get("test_episodes", 0) < 0:
+        raise ValueError(f"test_episodes must be >= 0, got {options['test_episodes']}")
     if config.env not in _CHECKED_ENVS:  # a bad env (or a discrete one) fails here
         make_vector_env(dataclasses.replace(config, async_envs=False), num_envs=1).close()
         _CHECKED_ENVS.add(config.env)
@@ -302,7 +310,9 @@ ALGORITHM = Algorithm(
     run_job=run_job,
     write_outputs=write_outputs,
     report=report_data,
-    options={"trials": 1},
+    # test_episodes: fresh test episodes of each trial's final policy (safevar evaluate's), kept as the job's
+    # test_returns for the report's risk table; FrozenPointMass always draws its 100 (with the heat maps)
+    options={"trials": 1, "test_episodes": 0},
     check=check,
     trials_per_job=TRIALS_PER_JOB,
     read_run=read_run,

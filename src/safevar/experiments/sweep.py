@@ -360,15 +360,17 @@ def _plan_record(sweep: Sweep, jobs: list[tuple[JobSpec, Path]], out: Path) -> d
 
 
 def _comparable(record: dict[str, Any]) -> list[Any]:
-    """The jobs of a plan record as resume compares them: the workdir aside, and each config with the defaults
-    of the fields it lacks, so that a plan written before a config gained a field (at its default, which keeps
-    the old numbers) still resumes."""
+    """The jobs of a plan record as resume compares them: the workdir aside, and each config (and the options)
+    with the defaults of the fields it lacks, so that a plan written before a config gained a field (at its
+    default, which keeps the old numbers) still resumes."""
     jobs = []
     for job in record["jobs"]:
         job = {k: v for k, v in job.items() if k != "workdir"}
         try:
-            config_class = get(job["algorithm"]).config_class()
-            job["config"] = config_to_dict(config_from_dict(config_class, job["config"]))
+            algorithm = get(job["algorithm"])
+            job["config"] = config_to_dict(config_from_dict(algorithm.config_class(), job["config"]))
+            if "options" in job:  # options added since, at their defaults
+                job["options"] = {**algorithm.options, **job["options"]}
         except (KeyError, TypeError, ValueError):
             pass  # an unknown algorithm or a config this safevar cannot read: compared as written
         jobs.append(job)
