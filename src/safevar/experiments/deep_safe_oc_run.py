@@ -12,6 +12,15 @@ Layout of ``--out DIR`` (Safe PPO's, :mod:`safevar.experiments.safe_ppo_run`, pl
     DIR/score.png  DIR/score_std.png  score vs steps with +-1 std bands; averaged across-trial std per psi
     DIR/option_usage.png              each option's share of the steps over training (mean over trials), per psi
 
+On a Four Rooms env (one-hot or pixels, :mod:`.deep_oc_four_rooms`) each trial's final options are also evaluated
+exactly as tables on the tabular model and sampled on it, as the tabular Safe OC's (``summary.json``: per psi
+``exact_start_return_mean``/``_std``, ``exact_frozen_visit_fraction``, the test-phase ``frozen_visit_fraction``,
+each with ``*_per_trial``), and the tabular agent's map figures are drawn::
+
+    DIR/fig2_visitation.png           test-phase visits per state, one heat map per psi (frozen fractions in the title)
+    DIR/fig5_trajectories.png         trial 0's recorded trajectory per psi, coloured by option
+    DIR/terminations_<psi>.png        beta(s, w) of each option on the map, trial 0 (psi0p5 for psi 0.5)
+
 ``--psi`` takes one value per run: a number (one psi for every option) or a comma-separated list with one value per
 option (``--psi 0 0.1 0,0,0.1,0.1`` is three runs). The folder of a number is ``psi-<number>`` (``psi-0.1``, as
 Safe PPO's), that of a list ``psi-<v1>_<v2>_...`` (``psi-0_0_0.1_0.1``).
@@ -29,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.experiments import deep_oc_four_rooms
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
 from safevar.experiments.safe_ppo_run import _merge, _read_table, load_trial, score_axes, std_axes
 from safevar.experiments.safe_ppo_run import report_data as _score_report
@@ -191,7 +201,8 @@ def read_run(out: Path) -> tuple[str, list[Point]] | None:
 def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[dict, dict]:
     """The trials ``job.trials`` of one config as one batch (:func:`safevar.deep.safe_oc.train_batch`), trial k in
     ``workdir/trial-<k>`` with seed + k. A retry continues the batch from its checkpoints; a batch killed before
-    every trial had its first checkpoint starts again (the same numbers); a finished batch is only read."""
+    every trial had its first checkpoint starts again (the same numbers); a finished batch is only read. On Four
+    Rooms the final options are then evaluated exactly and sampled (:func:`.deep_oc_four_rooms.checkpoint_arrays`)."""
     import shutil
 
     from safevar.deep.safe_oc import CHECKPOINT_NAME, load_checkpoint, train_batch
@@ -219,6 +230,9 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
         "final_score": np.array([r["final_score"] for r in runs]),  # [trials]
         "option_usage": np.stack([u[:length] for u in usage]),  # [trials, iterations, options]
     }
+    rooms = deep_oc_four_rooms.four_rooms_env(config.env, config.max_episode_steps)
+    if rooms is not None:
+        arrays.update(deep_oc_four_rooms.checkpoint_arrays(paths, rooms, configs))
     return arrays, ({"resumed_from_step": resumed} if resumed else {})
 
 
@@ -231,8 +245,9 @@ def load_usage(directory: Path, options: int) -> np.ndarray:
 def write_outputs(
     out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
 ) -> dict:
-    """score.png, score_std.png and option_usage.png; returns the summary (per psi: the final score's mean and
-    across-trial std, the across-trial std averaged over training, the option usage of the last iteration)."""
+    """score.png, score_std.png and option_usage.png (on Four Rooms also the map figures); returns the summary (per
+    psi: the final score's mean and across-trial std, the across-trial std averaged over training, the option usage
+    of the last iteration; on Four Rooms the exact and test figures, :func:`.deep_oc_four_rooms.summary_fields`)."""
     from safevar.analysis.risk import std_across_trials
 
     scalar = all(not isinstance(p.config.psi, tuple) for p in points) and all(
@@ -258,12 +273,16 @@ def write_outputs(
             "final_option_usage": usage[:, -1].mean(0).tolist() if length else [],
         }
         entry.update({k: v for k, v in point.values.items() if k != "psi"})
+        entry.update(deep_oc_four_rooms.summary_fields(point))
         per_psi.append(entry)
     summary = {
         "score": "mean raw return of the last 100 training episodes; std: sample std (ddof=1) across trials",
         "option_usage": "each option's share of the last iteration's steps, mean over trials",
         "psi": per_psi,
     }
+    maps = all(deep_oc_four_rooms.has_maps(p.arrays[0]) for p in points)
+    if maps:
+        summary["exact"] = deep_oc_four_rooms.EXACT_NOTE
     out.mkdir(parents=True, exist_ok=True)
     ax = score_axes(curves, env)
     ax.set_title(f"Deep Safe OC{' on ' + env if env else ''}: score, mean \u00b11 std across trials")
@@ -271,6 +290,8 @@ def write_outputs(
     labels = None if scalar else [_label(p.values) for p in points]
     save_figure(std_axes(per_psi, env, labels=labels).figure, out / "score_std.png", dpi=100)
     save_figure(usage_figure(usages, env), out / "option_usage.png", dpi=100)
+    if maps:
+        deep_oc_four_rooms.draw(out, env, points)
     return summary
 
 
@@ -308,8 +329,13 @@ def usage_figure(usages: dict[str, tuple[np.ndarray, np.ndarray]], env: str = ""
 
 
 def report_data(point: Point) -> ReportData:
-    """As Safe PPO's: the score per iteration; final: each trial's final score."""
-    return _score_report(point)
+    """As Safe PPO's: the score per iteration; final: each trial's final score; on Four Rooms also the test
+    episodes' discounted returns (the risk table) and the frozen shares and exact std per trial."""
+    data = _score_report(point)
+    rollouts, per_trial = deep_oc_four_rooms.report_fields(point)
+    if rollouts is None:
+        return data
+    return dataclasses.replace(data, rollouts=rollouts, per_trial=per_trial)
 
 
 _CHECKED_ENVS: set[str] = set()
@@ -356,4 +382,6 @@ def _print_summary(summary: dict[str, Any]) -> None:
             f"{psi_text(row['psi']):>14} {row['trials']:>6d} {row['steps']:>9d} {row['final_score_mean']:>11.1f} "
             f"{row['final_score_std']:>9.1f} {row['averaged_across_trial_std']:>9.1f}  {usage}"
         )
+    for line in deep_oc_four_rooms.format_rows(summary):
+        print(line)
     sys.stdout.flush()

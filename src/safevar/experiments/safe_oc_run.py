@@ -292,7 +292,7 @@ def draw_figures(out: Path, model: TabularModel, results: list, labels: list | N
     """The figures; ``labels`` gives each result's (label, file-name slug) when psi alone does not tell them apart."""
     import matplotlib.pyplot as plt
 
-    from safevar.analysis import option_plots, plots
+    from safevar.analysis import plots
 
     labels = labels or [(psi_label(r.config.psi), psi_slug(r.config.psi)) for r, _ in results]
     label_of = {id(r): pair for (r, _), pair in zip(results, labels, strict=True)}
@@ -312,35 +312,66 @@ def draw_figures(out: Path, model: TabularModel, results: list, labels: list | N
     save_figure(fig, out / "fig4_learning_curves.png")
     if model.grid_shape is None:
         return
-    n = len(results)
-    vmax = max(float(ro.visits.sum(axis=0).max()) for _, ro in results)
+    maps = [
+        OptionMaps(
+            *label_of[id(result)],
+            rollouts.visits.sum(axis=0),
+            trials,
+            float(rollouts.frozen_visit_fraction.mean()),
+            rollouts.trajectory_states[0],
+            rollouts.trajectory_options[0],
+            result.termination[0],
+        )  # fmt: skip
+        for result, rollouts in results
+    ]
+    draw_option_maps(out, model, maps)
+
+
+@dataclasses.dataclass(frozen=True)
+class OptionMaps:
+    """What the map figures show of one point's options (tabular, or a deep agent's as tables)."""
+
+    label: str  # "psi=0.01": in the titles
+    slug: str  # "psi0p01": in the file names
+    visits: np.ndarray  # [S]: test-phase visits, summed over the trials
+    trials: int
+    frozen_fraction: float  # the test-phase frozen-visit fraction, mean over the trials
+    trajectory_states: np.ndarray  # [L]: trial 0's recorded trajectory, -1 after its end
+    trajectory_options: np.ndarray  # [L]: the option active in each of its states
+    termination: np.ndarray  # [S, W]: trial 0's beta(s, w)
+    note: str = ""  # appended to the frozen fraction in the visit map's title
+
+
+def draw_option_maps(out: Path, model: TabularModel, maps: list[OptionMaps]) -> None:
+    """fig2_visitation.png (one heat map per point, one scale), fig5_trajectories.png (trial 0's trajectory per
+    point coloured by option) and terminations_<slug>.png (each option's beta on the map, trial 0)."""
+    import matplotlib.pyplot as plt
+
+    from safevar.analysis import option_plots, plots
+
+    n = len(maps)
+    vmax = max(float(m.visits.max()) for m in maps)
     fig, axes = plt.subplots(1, n, figsize=(7.5 * n, 6), squeeze=False)
-    for ax, (result, rollouts) in zip(axes[0], results, strict=True):
+    for ax, m in zip(axes[0], maps, strict=True):
         plots.state_heatmap(
-            model, rollouts.visits.sum(axis=0), ax=ax, vmax=vmax, label=f"visits ({trials} trials)",
-            title=f"Test-phase visits, {label_of[id(result)][0]}\nfrozen fraction "
-            f"{rollouts.frozen_visit_fraction.mean():.3f} (frozen outlined)",
+            model, m.visits, ax=ax, vmax=vmax, label=f"visits ({m.trials} trials)",
+            title=f"Test-phase visits, {m.label}\nfrozen fraction {m.frozen_fraction:.3f}{m.note} (frozen outlined)",
         )  # fmt: skip
     save_figure(fig, out / "fig2_visitation.png")
     fig, axes = plt.subplots(1, n, figsize=(6 * n, 6), squeeze=False)
-    for ax, (result, rollouts) in zip(axes[0], results, strict=True):
+    for ax, m in zip(axes[0], maps, strict=True):
         option_plots.option_trajectory(
-            model, rollouts.trajectory_states[0], rollouts.trajectory_options[0], ax=ax,
-            title=f"Trajectory of trial 0, {label_of[id(result)][0]}",
-        )  # fmt: skip
+            model, m.trajectory_states, m.trajectory_options, ax=ax, title=f"Trajectory of trial 0, {m.label}"
+        )
     save_figure(fig, out / "fig5_trajectories.png")
-    for result, _ in results:
-        W = result.config.options
+    for m in maps:
+        W = m.termination.shape[1]
         fig, axes = plt.subplots(1, W, figsize=(5.5 * W, 5), squeeze=False)
         for w, ax in enumerate(axes[0]):
             option_plots.termination_map(
-                model,
-                result.termination[0],
-                w,
-                ax=ax,
-                title=f"beta of option {w}, {label_of[id(result)][0]}",
+                model, m.termination, w, ax=ax, title=f"beta of option {w}, {m.label}"
             )
-        save_figure(fig, out / f"terminations_{label_of[id(result)][1]}.png")
+        save_figure(fig, out / f"terminations_{m.slug}.png")
 
 
 def print_summary(summary: dict, out: Path, file=None) -> None:
