@@ -10,9 +10,10 @@ The env is ``safevar/FourRoomsOneHot-v0`` (``--obs onehot``: one vector per tabu
 trial's final options are tables over the model's states (:func:`safevar.deep.safe_oc.tabular_options`): the exact
 mean and std of the discounted return from the start distribution (:mod:`safevar.exact` on the option model) and the
 exact frozen-visit fraction (expected steps in frozen cells over expected steps per episode, no time limit,
-:func:`safevar.tabular.safe_oc.cell_visits`). Rewards are scaled by ``--reward-scale`` (default 0.02: the goal pays
-1) without return normalisation, so psi here is the tabular agent's psi divided by the reward scale (0.5 here is the
-tabular default 0.01). A pilot, not a result.
+:func:`safevar.tabular.safe_oc.cell_visits`), as ``safevar train deep-safe-oc`` evaluates them on Four Rooms
+(:mod:`safevar.experiments.deep_oc_four_rooms`, whose functions this script calls). Rewards are scaled by
+``--reward-scale`` (default 0.02: the goal pays 1) without return normalisation, so psi here is the tabular agent's
+psi divided by the reward scale (0.5 here is the tabular default 0.01). A pilot, not a result.
 """
 
 from __future__ import annotations
@@ -36,13 +37,11 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None, help="also write the table here")
     args = parser.parse_args()
 
-    from safevar import exact
     from safevar.deep import safe_oc
     from safevar.envs import OBS_MODE_IDS
-    from safevar.envs.four_rooms import FourRoomsEnv, observations_of_states
+    from safevar.envs.four_rooms import observation_space_of
+    from safevar.experiments.deep_oc_four_rooms import exact_figures, four_rooms_env, options_of
     from safevar.io import write_json
-    from safevar.tabular import option_model
-    from safevar.tabular.safe_oc import cell_visits
 
     base = safe_oc.Config(
         env=OBS_MODE_IDS[args.obs], options=args.options, total_steps=args.steps, num_envs=8, num_steps=128, num_minibatches=8,
@@ -55,8 +54,8 @@ def main() -> None:
     start = time.perf_counter()
     results = safe_oc.train_batch(configs)
     seconds = time.perf_counter() - start
-    model = FourRoomsEnv().model
-    images = observations_of_states(model, args.obs)  # [S, *obs_shape]: what the env shows in each state
+    rooms = four_rooms_env(base.env)  # the env's tabular model and what the agent sees of each state
+    obs_shape = observation_space_of(rooms.model, rooms.obs_mode).shape
     print(f"{len(configs)} trials x {args.steps} steps in {seconds:.0f} s: "
           f"{len(configs) * args.steps / seconds:.0f} steps/s summed over the batch")  # fmt: skip
     print(
@@ -64,27 +63,22 @@ def main() -> None:
     )
     rows = []
     for config, result in zip(configs, results, strict=True):
-        nets = safe_oc.Networks(config, [0], images.shape[1:], gym.spaces.Discrete(4))
+        nets = safe_oc.Networks(config, [0], obs_shape, gym.spaces.Discrete(4))
         nets.load_trial_state(0, {n: {k.split(".", 1)[1]: v for k, v in result.parameters.items()
                                       if k.startswith(n + ".")} for n in nets.names})  # fmt: skip
-        t = safe_oc.tabular_options(nets, images)
-        pi, beta, mu = t["intra_policy"], t["termination"], t["option_policy"]
-        aug = option_model.option_model(model, beta, mu)
-        ret = exact.start_return(aug, option_model.flat_policy(pi), config.gamma)
-        visits, _ = cell_visits(model, pi, beta, mu)
-        frozen = visits[model.frozen].sum() / visits.sum()
+        ret = exact_figures(rooms.model, options_of(nets, rooms), config.gamma)  # no obs normalisation here
         usage = " ".join(f"{result.metrics[f'usage_option_{w}'][-1]:.2f}" for w in range(config.options))
         length = result.episode_lengths[-100:].mean()
-        print(f"{config.psi:>5g} {config.seed:>4d} {result.final_score:>7.1f} {length:>7.1f} {ret.mean:>10.2f} "
-              f"{ret.std:>9.2f} {frozen:>7.3f}  {usage}")  # fmt: skip
+        print(f"{config.psi:>5g} {config.seed:>4d} {result.final_score:>7.1f} {length:>7.1f} {ret['mean']:>10.2f} "
+              f"{ret['std']:>9.2f} {ret['frozen_fraction']:>7.3f}  {usage}")  # fmt: skip
         rows.append({
             "psi": config.psi, "seed": config.seed, "score": result.final_score, "episode_length": float(length),
-            "exact_mean": ret.mean, "exact_std": ret.std, "frozen_fraction": float(frozen),
+            "exact_mean": ret["mean"], "exact_std": ret["std"], "frozen_fraction": ret["frozen_fraction"],
             "usage": [float(result.metrics[f"usage_option_{w}"][-1]) for w in range(config.options)],
         })  # fmt: skip
     if args.json is not None:
         write_json(args.json, {
-            "obs": args.obs, "env": base.env, "torso": safe_oc.torso_kind(base, images.shape[1:]),
+            "obs": args.obs, "env": base.env, "torso": safe_oc.torso_kind(base, obs_shape),
             "steps_per_trial": args.steps, "trials": args.trials, "seconds": seconds,
             "steps_per_second_summed": len(configs) * args.steps / seconds, "config": dataclasses.asdict(base),
             "trials_table": rows,

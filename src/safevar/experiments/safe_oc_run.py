@@ -371,6 +371,7 @@ def draw_option_maps(out: Path, model: TabularModel, maps: list[OptionMaps]) -> 
             option_plots.termination_map(
                 model, m.termination, w, ax=ax, title=f"beta of option {w}, {m.label}"
             )
+        fig.tight_layout()  # the colour bars' labels clear the next map's axis label
         save_figure(fig, out / f"terminations_{m.slug}.png")
 
 
