@@ -143,7 +143,15 @@ def test_cli_on_four_rooms_writes_the_maps_and_the_exact_figures(tmp_path, capsy
         "--trials",
         "2",
     ]
-    assert main([*argv, "--reward-scale", "0.02", "--norm-reward", "false", "--out", str(out), *TINY]) == 0
+    flags = [
+        "--reward-scale",
+        "0.02",
+        "--norm-reward",
+        "false",
+        "--total-steps",
+        "128",
+    ]  # one iteration a trial
+    assert main([*argv, "--out", str(out), *TINY, *flags]) == 0
     assert "frozen (exact)" in capsys.readouterr().out
     for name in (*MAPS, "terminations_psi0.png", "terminations_psi0p5.png", "option_usage.png"):
         assert (out / name).stat().st_size > 5000, name
