@@ -253,4 +253,6 @@ psi = [0.0, 0.2]
     assert row["test_return_mean"] == pytest.approx(arrays["test_returns"].mean())
     capsys.readouterr()
     assert main(["report", str(out), "--reps", "100", "--mv-lambda", "0.5"]) == 0
-    assert "Risk and return of the final policies (3 test episodes per trial" in (out / "report.md").read_text()
+    assert (
+        "Risk and return of the final policies (3 test episodes per trial" in (out / "report.md").read_text()
+    )
