@@ -94,9 +94,7 @@ episodes in progress restart and the run is no longer bit-identical.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -106,17 +104,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from safevar.config import arg, check, config_from_dict, config_to_dict
+from safevar.config import arg, check, config_from_dict
 from safevar.deep import batch
 from safevar.deep import checkpoint as ckpt_io
-from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
-from safevar.deep.envs import Snapshot, get_snapshots, make_env, set_snapshots, trial_seeds
+from safevar.deep.checkpoint import CHECKPOINT_NAME
+from safevar.deep.envs import Snapshot, make_env
 from safevar.deep.envs import make_vector_env as _make_vector_env
 from safevar.deep.evaluation import episode_quotas, fresh_episode_returns
 from safevar.deep.networks import BatchedAdam, ParameterBuffer, clip_grad_norm_per_trial, mlp, pad_rows
 from safevar.deep.normalise import RunningMeanStd, normalise_obs
 from safevar.deep.wrappers import with_action_noise
-from safevar.maths import gae, gamma_bar, mvpi_reward, td_error, variance_gae
+from safevar.maths import explained_variance, gae, gamma_bar, mvpi_reward, td_error, variance_gae
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -146,7 +144,7 @@ __all__ = [
 OBJECTIVES = ("variance-critic", "mvpi")
 CHECKPOINT_FORMAT = "safevar.safe_ppo"
 CHECKPOINT_VERSION = 2  # version 1 (single-trial nn.Module layout, same tensor names) can still be evaluated
-SCORE_WINDOW = 100  # the score is the mean return of the last 100 training episodes
+SCORE_WINDOW = batch.SCORE_WINDOW  # the score is the mean return of the last 100 training episodes
 
 
 # ----------------------------------------------------------------------------------------------------- config
@@ -324,22 +322,11 @@ METRICS = (
 
 
 @dataclasses.dataclass
-class Result:
-    """What :func:`train` returns: metrics per iteration, every training episode, the final parameters."""
+class Result(batch.TrialResult):
+    """What :func:`train` returns: metrics per iteration, every training episode, the final parameters
+    (``final_score``: the mean raw return of the last 100 training episodes, NaN if no episode ended)."""
 
     config: Config
-    metrics: dict[str, np.ndarray]
-    episode_returns: np.ndarray
-    episode_lengths: np.ndarray
-    episode_steps: np.ndarray  # global step at which each episode ended
-    parameters: dict[str, torch.Tensor]
-    run_dir: Path | None
-
-    @property
-    def final_score(self) -> float:
-        """Mean raw return of the last 100 training episodes (NaN if no episode ended)."""
-        tail = self.episode_returns[-SCORE_WINDOW:]
-        return float(np.mean(tail)) if tail.size else float("nan")
 
 
 def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
@@ -441,11 +428,6 @@ def compute_advantages(
     }
 
 
-def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
-    var = float(np.var(target))
-    return float("nan") if var == 0 else 1.0 - float(np.var(target - pred)) / var
-
-
 # --------------------------------------------------------------------------------------------------- training
 def train(
     config: Config,
@@ -489,52 +471,23 @@ def train_batch(
     networks, pipelined (:func:`safevar.deep.batch.run_pipelined`): while one group's envs step, the previous
     group's update runs in a second thread. It changes the wall-clock time, never the numbers; it can only help
     when a core is free (on our shared 2-core machine it measured anywhere from 25% faster to 48% slower, and it
-    costs ~15% more CPU time per step). The other arguments are as in :func:`train`.
+    costs ~15% more CPU time per step). The other arguments are as in :func:`train`. The batch's driver (run
+    folders, checkpoints and resume, the environment snapshots) is :func:`safevar.deep.batch.train_batch`.
     """
-    configs = list(configs)
-    batch.check_batch(configs)
-    paths = batch.check_run_dirs(run_dirs, len(configs))
-    n_groups = 1 if groups is None else groups
-    check(n_groups >= 1, f"groups must be >= 1, got {n_groups}")
-    torch.set_num_threads(configs[0].torch_threads)
-    ckpts = None
-    if resume:
-        if paths is None:
-            raise FileNotFoundError("nothing to resume: no run_dir given")
-        ckpts = [_load_for_resume(config, path) for config, path in zip(configs, paths, strict=True)]
-
-        def advance(lagging: list[int], iteration: int) -> None:
-            pick = [configs[k] for k in lagging], [paths[k] for k in lagging], [ckpts[k] for k in lagging]
-            _run(*pick, False, None, until=iteration)
-
-        ckpts = batch.catch_up(ckpts, advance, lambda k: load_checkpoint(paths[k] / CHECKPOINT_NAME))
-    return _run(configs, paths, ckpts, progress, max_iterations, groups=n_groups)
+    return batch.train_batch(
+        _Group, configs, run_dirs=run_dirs, resume=resume, progress=progress, max_iterations=max_iterations,
+        groups=1 if groups is None else groups,
+    )  # fmt: skip
 
 
-def _load_for_resume(config: Config, path: Path) -> dict[str, Any]:
-    ckpt_path = path / CHECKPOINT_NAME
-    if not ckpt_path.is_file():
-        raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {path}")
-    ckpt = load_checkpoint(ckpt_path)
-    if ckpt["version"] != CHECKPOINT_VERSION:
-        raise ValueError(f"{ckpt_path} was written by an older safevar: it can be evaluated, not resumed")
-    try:
-        saved = config_from_dict(Config, ckpt["config"])
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{ckpt_path} has no valid config ({exc})") from None
-    if saved != config:
-        raise ValueError(
-            f"{ckpt_path} was written by a different config; resume with the run's own config.json"
-        )
-    return ckpt
-
-
-class _Trials:
+class _Trials(batch.Trials):
     """Everything that changes during training, for K trials: networks, optimiser, normalisers, counters."""
+
+    FORMAT, VERSION, RESULT = CHECKPOINT_FORMAT, CHECKPOINT_VERSION, Result
 
     def __init__(self, configs: list[Config], obs_dim: int, act_dim: int) -> None:
         config = configs[0]
-        self.configs, self.k, self.e = configs, len(configs), config.num_envs
+        super().__init__(configs, (obs_dim,), config.norm_obs, METRICS)
         generators = [torch.Generator().manual_seed(c.seed) for c in configs]
         self.agent = Agent(generators, obs_dim, act_dim, config.hidden_size)
         # Built after the agent, so that its initialisation never changes the agent's: psi = 0 is plain PPO.
@@ -547,171 +500,45 @@ class _Trials:
         if self.sigma is not None:
             self.buffers.append(ParameterBuffer(self.sigma))
         self.optimizer = BatchedAdam(self.buffers, eps=1e-5)
-        self.action_rngs, self.minibatch_rngs = [], []
-        for c in configs:
-            action_seed, minibatch_seed = np.random.SeedSequence(c.seed).spawn(2)
-            self.action_rngs.append(np.random.default_rng(action_seed))
-            self.minibatch_rngs.append(np.random.default_rng(minibatch_seed))
         self.psi = np.array([[c.psi] for c in configs])  # [K, 1], broadcasts against [T, K, E]
-        self.obs_rms = RunningMeanStd(self.k, (obs_dim,)) if config.norm_obs else None
-        self.return_rms = RunningMeanStd(self.k, ()) if config.norm_reward else None
-        self.discounted_return = np.zeros((self.k, self.e))
-        self.episode_return = np.zeros((self.k, self.e))
-        self.episode_length = np.zeros((self.k, self.e), np.int64)
-        self.episodes: list[list[tuple[int, float, int]]] = [
-            [] for _ in configs
-        ]  # (step, raw return, length)
-        self.metrics: list[list[list[float]]] = [[] for _ in configs]
-        self.iteration = 0
-        self.global_step = 0
-        self.obs_raw = np.zeros((self.k, self.e, obs_dim))
 
     def action_std(self) -> np.ndarray:
         """``exp(log_std)`` per trial, ``[K, 1, act_dim]`` float64 (one trial at a time: K-independent)."""
         logstd = self.agent.actor_logstd.detach().numpy().astype(np.float64)
         return np.stack([np.exp(row) for row in logstd])
 
-    def checkpoint(self, k: int, snapshots: list[dict[str, Any]], finished: bool) -> dict[str, Any]:
-        """Trial k's complete state (its envs' ``snapshots`` included), in the single-trial layout."""
+    def save(self, k: int) -> dict[str, Any]:
         return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "config": config_to_dict(self.configs[k]),
-            "finished": finished,
-            "iteration": self.iteration,
-            "global_step": self.global_step,
             "agent": self.buffers[0].trial_state(k),
             "sigma": self.buffers[1].trial_state(k) if self.sigma is not None else {},
             "optimizer": self.optimizer.trial_state(k),
-            "obs_rms": self.obs_rms.trial_state(k) if self.obs_rms is not None else {},
-            "return_rms": self.return_rms.trial_state(k) if self.return_rms is not None else {},
-            "discounted_return": torch.from_numpy(self.discounted_return[k].copy()),
-            "episode_return": torch.from_numpy(self.episode_return[k].copy()),
-            "episode_length": torch.from_numpy(self.episode_length[k].copy()),
-            "episodes": torch.tensor(self.episodes[k], dtype=torch.float64).reshape(-1, 3),
-            "metrics": torch.tensor(self.metrics[k], dtype=torch.float64).reshape(-1, len(METRICS)),
-            "action_rng": self.action_rngs[k].bit_generator.state,
-            "minibatch_rng": self.minibatch_rngs[k].bit_generator.state,
-            "obs_raw": torch.from_numpy(np.array(self.obs_raw[k], np.float64)),
-            "env_snapshots": snapshots,
         }
 
-    def restore(self, k: int, ckpt: dict[str, Any]) -> None:
-        """Load trial k from a checkpoint written by :meth:`checkpoint` (its envs are restored separately)."""
+    def load(self, k: int, ckpt: dict[str, Any]) -> None:
         self.buffers[0].load_trial_state(k, ckpt["agent"])
         if self.sigma is not None:
             self.buffers[1].load_trial_state(k, ckpt["sigma"])
         self.optimizer.load_trial_state(k, ckpt["optimizer"])
-        if self.obs_rms is not None:
-            self.obs_rms.load_trial_state(k, ckpt["obs_rms"])
-        if self.return_rms is not None:
-            self.return_rms.load_trial_state(k, ckpt["return_rms"])
-        self.discounted_return[k] = ckpt["discounted_return"].numpy()
-        self.episode_return[k] = ckpt["episode_return"].numpy()
-        self.episode_length[k] = ckpt["episode_length"].numpy()
-        self.episodes[k] = [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
-        self.metrics[k] = ckpt["metrics"].tolist()
-        self.action_rngs[k].bit_generator.state = ckpt["action_rng"]
-        self.minibatch_rngs[k].bit_generator.state = ckpt["minibatch_rng"]
-        self.iteration = int(ckpt["iteration"])
-        self.global_step = int(ckpt["global_step"])
-        self.obs_raw[k] = ckpt["obs_raw"].numpy()
 
-    def result(self, k: int, run_dir: Path | None) -> Result:
-        metrics = np.array(self.metrics[k], np.float64).reshape(-1, len(METRICS))
-        episodes = np.array(self.episodes[k], np.float64).reshape(-1, 3)
+    def parameters(self, k: int) -> dict[str, torch.Tensor]:
         parameters = {f"agent.{n}": t for n, t in self.buffers[0].trial_state(k).items()}
         if self.sigma is not None:
             parameters.update({f"sigma.{n}": t for n, t in self.buffers[1].trial_state(k).items()})
-        return Result(
-            config=self.configs[k],
-            metrics={name: metrics[:, i] for i, name in enumerate(METRICS)},
-            episode_returns=episodes[:, 1],
-            episode_lengths=episodes[:, 2].astype(np.int64),
-            episode_steps=episodes[:, 0].astype(np.int64),
-            parameters=parameters,
-            run_dir=run_dir,
-        )
+        return parameters
 
 
-def _run(
-    configs: list[Config],
-    paths: list[Path] | None,
-    ckpts: list[dict[str, Any]] | None,
-    progress: bool | Callable[[int], None],
-    max_iterations: int | None,
-    until: int | None = None,
-    groups: int = 1,
-) -> list[Result]:
-    config = configs[0]
-    end = config.num_iterations if until is None else until
-    parts: list[_Group] = []
-    try:
-        for part in batch.split(len(configs), groups):
-            parts.append(_Group(configs[part], paths and paths[part], ckpts and ckpts[part], end))
-        k_all = len(configs)
-        batch.run_pipelined(
-            parts,
-            end=end,
-            max_iterations=max_iterations,
-            progress=progress,
-            total_steps=config.num_iterations * config.batch_size * k_all,
-            initial_steps=parts[0].state.global_step * k_all,
-        )
-    finally:
-        for group in parts:
-            group.close()
-    return [g.state.result(k, g.paths[k] if g.paths else None) for g in parts for k in range(g.state.k)]
+class _Group(batch.TrialGroup):
+    """Trials that share one vector env and one set of batched networks; the rest is the shared driver's."""
 
+    SCALARS, VERSION = "safe_ppo", CHECKPOINT_VERSION
 
-class _Group:
-    """Trials that share one vector env and one set of batched networks (:class:`safevar.deep.batch.Group`)."""
+    def make_envs(self, config: Config, num_envs: int) -> gym.vector.VectorEnv:
+        return make_vector_env(config, num_envs)
 
-    def __init__(
-        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None, end: int
-    ) -> None:
-        config = configs[0]
-        self.paths, self.end = paths, end
-        self.folders: list[TrialFolder] = []
-        self.envs = make_vector_env(config, len(configs) * config.num_envs)
-        try:
-            self._start(configs, paths, ckpts)
-        except BaseException:
-            self.close()
-            raise
-
-    def _start(
-        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None
-    ) -> None:
-        config = configs[0]
+    def make_trials(self, configs: list[Config]) -> _Trials:
         obs_dim = int(np.prod(self.envs.single_observation_space.shape))
         act_dim = int(np.prod(self.envs.single_action_space.shape))
-        self.state = state = _Trials(configs, obs_dim, act_dim)
-        seeds = trial_seeds([c.seed for c in configs], config.num_envs)
-        if ckpts is not None:
-            self.envs.reset(seed=seeds)
-            _restore(state, ckpts, self.envs)
-        else:
-            state.obs_raw = self.envs.reset(seed=seeds)[0].reshape(state.k, state.e, obs_dim)
-            if state.obs_rms is not None:
-                state.obs_rms.update(state.obs_raw)
-        if paths is not None:
-            purge = state.global_step if ckpts is not None else None
-            self.folders = [
-                TrialFolder(p, config_to_dict(c), c.tensorboard, purge)
-                for c, p in zip(configs, paths, strict=True)
-            ]
-        self.obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
-        self.done_this_call = 0
-        self.last_time = time.perf_counter()
-
-    @property
-    def iteration(self) -> int:
-        return self.state.iteration
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.state.configs[0].batch_size * self.state.k
+        return _Trials(configs, obs_dim, act_dim)
 
     def rollout(self) -> dict[str, Any]:
         return _rollout(self)
@@ -719,13 +546,9 @@ class _Group:
     def learn(self, rollout: dict[str, Any]) -> dict[str, Any]:
         return _learn(self, rollout)
 
-    def finish(self, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
-        return _finish(self, rollout, stats)
-
-    def close(self) -> None:
-        self.envs.close()
-        for folder in self.folders:
-            folder.close()
+    @staticmethod
+    def read_checkpoint(path: Path) -> dict[str, Any]:
+        return load_checkpoint(path)
 
 
 def _rollout(part: _Group) -> dict[str, Any]:
@@ -875,69 +698,6 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         ]
     )
     return stats
-
-
-def _finish(part: _Group, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
-    """Metrics of the iteration that just ended; the trials' checkpoints (taken now) if one is due."""
-    state = part.state
-    config = state.configs[0]
-    state.iteration += 1
-    part.done_this_call += 1
-    now = time.perf_counter()
-    elapsed, part.last_time = now - part.last_time, now
-    for k in range(state.k):
-        recent = [r for _, r, _ in state.episodes[k][-SCORE_WINDOW:]]
-        finished = rollout["finished"][k]
-        row = {
-            "iteration": state.iteration,
-            "global_step": state.global_step,
-            "episodic_return": float(np.mean(finished)) if finished else float("nan"),
-            "score": float(np.mean(recent)) if recent else float("nan"),
-            "episodes": len(state.episodes[k]),
-            "learning_rate": rollout["lrs"][0],
-            "steps_per_second": config.batch_size / elapsed,
-            **{name: float(values[k]) for name, values in stats.items()},
-        }
-        state.metrics[k].append([float(row[name]) for name in METRICS])
-        if part.folders:
-            for name in METRICS[2:]:
-                if math.isfinite(row[name]):
-                    part.folders[k].writer.add_scalar(f"safe_ppo/{name}", row[name], state.global_step)
-    last = state.iteration == config.num_iterations
-    if not part.folders or not (
-        last or state.iteration == part.end or state.iteration % config.checkpoint_every == 0
-    ):
-        return None
-    snapshots = get_snapshots(part.envs)  # now, before this group's next rollout moves its envs
-    ckpts = [
-        state.checkpoint(k, snapshots[k * state.e : (k + 1) * state.e], finished=last) for k in range(state.k)
-    ]
-    return [
-        functools.partial(folder.write, ckpt, METRICS, ckpt["metrics"].tolist(), _episode_rows(ckpt))
-        for folder, ckpt in zip(part.folders, ckpts, strict=True)
-    ]
-
-
-def _episode_rows(ckpt: dict[str, Any]) -> list[tuple[int, float, int]]:
-    return [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
-
-
-def _restore(state: _Trials, ckpts: list[dict[str, Any]], envs: gym.vector.VectorEnv) -> None:
-    try:
-        for k, ckpt in enumerate(ckpts):
-            state.restore(k, ckpt)
-        restored = set_snapshots(envs, [snap for ckpt in ckpts for snap in ckpt["env_snapshots"]])
-    except (KeyError, RuntimeError, TypeError, IndexError) as exc:
-        raise ValueError(
-            f"checkpoint does not match this config: {' '.join(str(exc).split())[:200]}"
-        ) from None
-    if not all(restored):  # documented exception: envs whose state cannot be restored start fresh episodes
-        seeds = trial_seeds([c.seed + 1_000_003 * state.iteration for c in state.configs], state.e)
-        obs, _ = envs.reset(seed=seeds)
-        state.obs_raw = obs.reshape(state.obs_raw.shape)
-        state.episode_return[:] = 0.0
-        state.episode_length[:] = 0
-        state.discounted_return[:] = 0.0
 
 
 def _sigma(state: _Trials, obs: torch.Tensor) -> np.ndarray:

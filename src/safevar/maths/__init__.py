@@ -4,6 +4,7 @@ Conventions (after rlax): a step's inputs carry the suffix of the step they come
 ``discounts`` (``gamma * (1 - terminated)``); ``values`` is one step longer than ``rewards`` for a single trajectory.
 """
 
+from safevar.maths.diagnostics import explained_variance
 from safevar.maths.mean_variance import mvpi_reward
 from safevar.maths.returns import (
     discounted_returns,
@@ -17,6 +18,7 @@ from safevar.maths.returns import (
 
 __all__ = [
     "discounted_returns",
+    "explained_variance",
     "gae",
     "gamma_bar",
     "lambda_returns",
