@@ -102,10 +102,8 @@ option takes over 95% of an iteration's steps or the mean termination probabilit
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import math
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -115,12 +113,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from safevar.config import arg, check, config_from_dict, config_to_dict
+from safevar.config import arg, check, config_from_dict
 from safevar.deep import batch, torsos
 from safevar.deep import checkpoint as ckpt_io
 from safevar.deep import envs as deep_envs
-from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
-from safevar.deep.envs import get_snapshots, is_ale_id, set_snapshots, trial_seeds
+from safevar.deep.checkpoint import CHECKPOINT_NAME
+from safevar.deep.envs import is_ale_id
 from safevar.deep.evaluation import episode_quotas
 from safevar.deep.networks import (
     BatchedAdam,
@@ -131,7 +129,7 @@ from safevar.deep.networks import (
     pad_rows,
 )
 from safevar.deep.normalise import RunningMeanStd, normalise_obs
-from safevar.maths import gae, gamma_bar, td_error, variance_td_target
+from safevar.maths import explained_variance, gae, gamma_bar, td_error, variance_td_target
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -156,7 +154,7 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "safevar.deep_safe_oc"
 CHECKPOINT_VERSION = 1
-SCORE_WINDOW = 100  # the score is the mean return of the last 100 training episodes
+SCORE_WINDOW = batch.SCORE_WINDOW  # the score is the mean return of the last 100 training episodes
 TORSOS = torsos.TORSO_KINDS  # ("mlp", "minatar", "nature"); "auto" picks one by torso_kind
 USAGE_WARNING = 0.95  # one option above this share of an iteration's steps is logged
 BETA_SATURATION = 0.01  # mean termination probability below this or above 1 minus it is logged
@@ -341,22 +339,11 @@ def metric_names(options: int) -> tuple[str, ...]:
 
 
 @dataclasses.dataclass
-class Result:
-    """What :func:`train` returns: metrics per iteration, every training episode, the final parameters."""
+class Result(batch.TrialResult):
+    """What :func:`train` returns: metrics per iteration, every training episode, the final parameters
+    (``final_score``: the mean raw return of the last 100 training episodes, NaN if no episode ended)."""
 
     config: Config
-    metrics: dict[str, np.ndarray]
-    episode_returns: np.ndarray
-    episode_lengths: np.ndarray
-    episode_steps: np.ndarray  # global step at which each episode ended
-    parameters: dict[str, torch.Tensor]
-    run_dir: Path | None
-
-    @property
-    def final_score(self) -> float:
-        """Mean raw return of the last 100 training episodes (NaN if no episode ended)."""
-        tail = self.episode_returns[-SCORE_WINDOW:]
-        return float(np.mean(tail)) if tail.size else float("nan")
 
 
 def make_vector_env(config: Config, num_envs: int | None = None) -> gym.vector.VectorEnv:
@@ -646,11 +633,6 @@ def option_targets(
     }
 
 
-def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
-    var = float(np.var(target))
-    return float("nan") if var == 0 else 1.0 - float(np.var(target - pred)) / var
-
-
 # --------------------------------------------------------------------------------------------------- training
 def train(
     config: Config,
@@ -680,200 +662,62 @@ def train_batch(
     Trial k writes ``run_dirs[k]`` (config.json, metrics.csv, episodes.csv, tensorboard/, checkpoint.pt) and its
     numbers equal those of ``train(configs[k])``. ``resume`` continues every trial from its checkpoint (lagging
     trials are first brought up to the others, :func:`safevar.deep.batch.catch_up`); ``max_iterations`` stops after
-    that many iterations in this call, as if killed after the last checkpoint.
+    that many iterations in this call, as if killed after the last checkpoint. The batch's driver (run folders,
+    checkpoints and resume, the environment snapshots) is :func:`safevar.deep.batch.train_batch`.
     """
-    configs = list(configs)
-    batch.check_batch(configs)
-    paths = batch.check_run_dirs(run_dirs, len(configs))
-    torch.set_num_threads(configs[0].torch_threads)
-    ckpts = None
-    if resume:
-        if paths is None:
-            raise FileNotFoundError("nothing to resume: no run_dir given")
-        ckpts = [_load_for_resume(config, path) for config, path in zip(configs, paths, strict=True)]
-
-        def advance(lagging: list[int], iteration: int) -> None:
-            pick = [configs[k] for k in lagging], [paths[k] for k in lagging], [ckpts[k] for k in lagging]
-            _run(*pick, False, None, until=iteration)
-
-        ckpts = batch.catch_up(ckpts, advance, lambda k: load_checkpoint(paths[k] / CHECKPOINT_NAME))
-    return _run(configs, paths, ckpts, progress, max_iterations)
+    return batch.train_batch(
+        _Group, configs, run_dirs=run_dirs, resume=resume, progress=progress, max_iterations=max_iterations
+    )
 
 
-def _load_for_resume(config: Config, path: Path) -> dict[str, Any]:
-    ckpt_path = path / CHECKPOINT_NAME
-    if not ckpt_path.is_file():
-        raise FileNotFoundError(f"nothing to resume: no {CHECKPOINT_NAME} in {path}")
-    ckpt = load_checkpoint(ckpt_path)
-    try:
-        saved = config_from_dict(Config, ckpt["config"])
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{ckpt_path} has no valid config ({exc})") from None
-    if saved != config:
-        raise ValueError(
-            f"{ckpt_path} was written by a different config; resume with the run's own config.json"
-        )
-    return ckpt
-
-
-def _run(configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None,
-         progress: bool | Callable[[int], None], max_iterations: int | None, until: int | None = None) -> list[Result]:  # fmt: skip
-    config = configs[0]
-    end = config.num_iterations if until is None else until
-    group = _Group(configs, paths, ckpts, end)
-    try:
-        batch.run_pipelined(
-            [group], end=end, max_iterations=max_iterations, progress=progress,
-            total_steps=config.num_iterations * config.batch_size * len(configs),
-            initial_steps=group.state.global_step * len(configs),
-        )  # fmt: skip
-    finally:
-        group.close()
-    return [group.state.result(k, paths[k] if paths else None) for k in range(group.state.k)]
-
-
-class _Trials:
+class _Trials(batch.Trials):
     """Everything that changes during training, for K trials: networks, optimiser, normalisers, option state."""
+
+    FORMAT, VERSION, RESULT = CHECKPOINT_FORMAT, CHECKPOINT_VERSION, Result
+    RNG_KEYS = ("act_rng", "minibatch_rng")
+    PER_ENV = (*batch.Trials.PER_ENV, "option", "new_episode")
 
     def __init__(self, configs: list[Config], obs_shape: tuple[int, ...], action_space: gym.Space) -> None:
         config = configs[0]
-        self.configs, self.k, self.e, self.w = configs, len(configs), config.num_envs, config.options
+        super().__init__(configs, obs_shape, normalises_obs(config, obs_shape), metric_names(config.options))
+        self.w = config.options
         self.nets = Networks(config, [c.seed for c in configs], obs_shape, action_space)
         self.optimizer = BatchedAdam(self.nets.buffers, eps=1e-5)
-        self.act_rngs, self.minibatch_rngs = [], []
-        for c in configs:
-            act_seed, minibatch_seed = np.random.SeedSequence(c.seed).spawn(2)
-            self.act_rngs.append(np.random.default_rng(act_seed))
-            self.minibatch_rngs.append(np.random.default_rng(minibatch_seed))
         self.psi = np.stack([c.psi_per_option for c in configs])  # [K, W]
-        self.obs_rms = RunningMeanStd(self.k, obs_shape) if normalises_obs(config, obs_shape) else None
-        self.return_rms = RunningMeanStd(self.k, ()) if config.norm_reward else None
-        self.discounted_return = np.zeros((self.k, self.e))
-        self.episode_return = np.zeros((self.k, self.e))
-        self.episode_length = np.zeros((self.k, self.e), np.int64)
         self.option = np.zeros((self.k, self.e), np.int64)  # the option that entered the current state
         self.new_episode = np.ones((self.k, self.e), bool)  # the current state starts an episode
-        self.episodes: list[list[tuple[int, float, int]]] = [
-            [] for _ in configs
-        ]  # (step, raw return, length)
-        self.metrics: list[list[list[float]]] = [[] for _ in configs]
         self.warned: list[set[str]] = [set() for _ in configs]
-        self.iteration = 0
-        self.global_step = 0
-        self.obs_raw = np.zeros((self.k, self.e, *obs_shape))
 
-    def checkpoint(self, k: int, snapshots: list[dict[str, Any]], finished: bool) -> dict[str, Any]:
-        """Trial k's complete state (its envs' ``snapshots`` included)."""
-        return {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "config": config_to_dict(self.configs[k]),
-            "finished": finished,
-            "iteration": self.iteration,
-            "global_step": self.global_step,
-            "networks": self.nets.trial_state(k),
-            "optimizer": self.optimizer.trial_state(k),
-            "obs_rms": self.obs_rms.trial_state(k) if self.obs_rms is not None else {},
-            "return_rms": self.return_rms.trial_state(k) if self.return_rms is not None else {},
-            "discounted_return": torch.from_numpy(self.discounted_return[k].copy()),
-            "episode_return": torch.from_numpy(self.episode_return[k].copy()),
-            "episode_length": torch.from_numpy(self.episode_length[k].copy()),
-            "option": torch.from_numpy(self.option[k].copy()),
-            "new_episode": torch.from_numpy(self.new_episode[k].copy()),
-            "episodes": torch.tensor(self.episodes[k], dtype=torch.float64).reshape(-1, 3),
-            "metrics": torch.tensor(self.metrics[k], dtype=torch.float64).reshape(
-                -1, len(metric_names(self.w))
-            ),
-            "warned": sorted(self.warned[k]),
-            "act_rng": self.act_rngs[k].bit_generator.state,
-            "minibatch_rng": self.minibatch_rngs[k].bit_generator.state,
-            "obs_raw": torch.from_numpy(np.array(self.obs_raw[k], np.float64)),
-            "env_snapshots": snapshots,
-        }
+    def save(self, k: int) -> dict[str, Any]:
+        return {"networks": self.nets.trial_state(k), "optimizer": self.optimizer.trial_state(k)}
 
-    def restore(self, k: int, ckpt: dict[str, Any]) -> None:
-        """Load trial k from a checkpoint written by :meth:`checkpoint` (its envs are restored separately)."""
+    def save_records(self, k: int) -> dict[str, Any]:
+        return {"warned": sorted(self.warned[k])}
+
+    def load(self, k: int, ckpt: dict[str, Any]) -> None:
         self.nets.load_trial_state(k, ckpt["networks"])
         self.optimizer.load_trial_state(k, ckpt["optimizer"])
-        if self.obs_rms is not None:
-            self.obs_rms.load_trial_state(k, ckpt["obs_rms"])
-        if self.return_rms is not None:
-            self.return_rms.load_trial_state(k, ckpt["return_rms"])
-        for name in ("discounted_return", "episode_return", "episode_length", "option", "new_episode"):
-            getattr(self, name)[k] = ckpt[name].numpy()
-        self.episodes[k] = [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
-        self.metrics[k] = ckpt["metrics"].tolist()
         self.warned[k] = set(ckpt["warned"])
-        self.act_rngs[k].bit_generator.state = ckpt["act_rng"]
-        self.minibatch_rngs[k].bit_generator.state = ckpt["minibatch_rng"]
-        self.iteration = int(ckpt["iteration"])
-        self.global_step = int(ckpt["global_step"])
-        self.obs_raw[k] = ckpt["obs_raw"].numpy()
 
-    def result(self, k: int, run_dir: Path | None) -> Result:
-        names = metric_names(self.w)
-        metrics = np.array(self.metrics[k], np.float64).reshape(-1, len(names))
-        episodes = np.array(self.episodes[k], np.float64).reshape(-1, 3)
-        parameters = {
-            f"{net}.{n}": t for net, state in self.nets.trial_state(k).items() for n, t in state.items()
-        }
-        return Result(
-            config=self.configs[k],
-            metrics={name: metrics[:, i] for i, name in enumerate(names)},
-            episode_returns=episodes[:, 1],
-            episode_lengths=episodes[:, 2].astype(np.int64),
-            episode_steps=episodes[:, 0].astype(np.int64),
-            parameters=parameters,
-            run_dir=run_dir,
-        )
+    def parameters(self, k: int) -> dict[str, torch.Tensor]:
+        return {f"{net}.{n}": t for net, state in self.nets.trial_state(k).items() for n, t in state.items()}
+
+    def restart_episodes(self, obs: np.ndarray) -> None:
+        super().restart_episodes(obs)
+        self.new_episode[:] = True  # fresh episodes draw fresh options
 
 
-class _Group:
-    """The batch's vector env and state (a :class:`safevar.deep.batch.Group` of one)."""
+class _Group(batch.TrialGroup):
+    """The batch's vector env and state; the rest is the shared driver's (:class:`safevar.deep.batch.TrialGroup`)."""
 
-    def __init__(self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None,
-                 end: int) -> None:  # fmt: skip
-        config = configs[0]
-        self.paths, self.end = paths, end
-        self.folders: list[TrialFolder] = []
-        self.envs = make_vector_env(config, len(configs) * config.num_envs)
-        try:
-            self._start(configs, paths, ckpts)
-        except BaseException:
-            self.close()
-            raise
+    SCALARS, VERSION = "deep_safe_oc", CHECKPOINT_VERSION
 
-    def _start(
-        self, configs: list[Config], paths: list[Path] | None, ckpts: list[dict[str, Any]] | None
-    ) -> None:
-        config = configs[0]
+    def make_envs(self, config: Config, num_envs: int) -> gym.vector.VectorEnv:
+        return make_vector_env(config, num_envs)
+
+    def make_trials(self, configs: list[Config]) -> _Trials:
         obs_shape = tuple(self.envs.single_observation_space.shape)
-        self.state = state = _Trials(configs, obs_shape, self.envs.single_action_space)
-        seeds = trial_seeds([c.seed for c in configs], config.num_envs)
-        if ckpts is not None:
-            self.envs.reset(seed=seeds)
-            _restore(state, ckpts, self.envs)
-        else:
-            state.obs_raw = self.envs.reset(seed=seeds)[0].reshape(state.obs_raw.shape)
-            if state.obs_rms is not None:
-                state.obs_rms.update(state.obs_raw)
-        if paths is not None:
-            purge = state.global_step if ckpts is not None else None
-            self.folders = [
-                TrialFolder(p, config_to_dict(c), c.tensorboard, purge)
-                for c, p in zip(configs, paths, strict=True)
-            ]
-        self.obs = normalise_obs(state.obs_raw, state.obs_rms, config.clip_obs)
-        self.done_this_call = 0
-        self.last_time = time.perf_counter()
-
-    @property
-    def iteration(self) -> int:
-        return self.state.iteration
-
-    @property
-    def steps_per_iteration(self) -> int:
-        return self.state.configs[0].batch_size * self.state.k
+        return _Trials(configs, obs_shape, self.envs.single_action_space)
 
     def rollout(self) -> dict[str, Any]:
         return _rollout(self)
@@ -881,32 +725,12 @@ class _Group:
     def learn(self, rollout: dict[str, Any]) -> dict[str, Any]:
         return _learn(self, rollout)
 
-    def finish(self, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
-        return _finish(self, rollout, stats)
+    def observe(self, k: int, row: dict[str, float], stats: dict[str, np.ndarray]) -> None:
+        _warn(self.state, k, row, float(stats["mean_beta"][k]))
 
-    def close(self) -> None:
-        self.envs.close()
-        for folder in self.folders:
-            folder.close()
-
-
-def _restore(state: _Trials, ckpts: list[dict[str, Any]], envs: gym.vector.VectorEnv) -> None:
-    try:
-        for k, ckpt in enumerate(ckpts):
-            state.restore(k, ckpt)
-        restored = set_snapshots(envs, [snap for ckpt in ckpts for snap in ckpt["env_snapshots"]])
-    except (KeyError, RuntimeError, TypeError, IndexError, ValueError) as exc:
-        raise ValueError(
-            f"checkpoint does not match this config: {' '.join(str(exc).split())[:200]}"
-        ) from None
-    if not all(restored):  # envs whose state cannot be restored start fresh episodes (and fresh options)
-        seeds = trial_seeds([c.seed + 1_000_003 * state.iteration for c in state.configs], state.e)
-        obs, _ = envs.reset(seed=seeds)
-        state.obs_raw = obs.reshape(state.obs_raw.shape)
-        state.episode_return[:] = 0.0
-        state.episode_length[:] = 0
-        state.discounted_return[:] = 0.0
-        state.new_episode[:] = True
+    @staticmethod
+    def read_checkpoint(path: Path) -> dict[str, Any]:
+        return load_checkpoint(path)
 
 
 def _sample(probs: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -968,8 +792,8 @@ def _rollout(part: _Group) -> dict[str, Any]:
         beta = heads.beta[:, :n_envs].numpy().astype(np.float64)
         mu = _softmax(heads.mu_logits[:, :n_envs].numpy().astype(np.float64))
         # Each trial draws the same numbers every step from its own stream, whatever happens: K-independent.
-        draws = [rng.random((3, n_envs)) for rng in state.act_rngs]
-        noise = np.stack([rng.standard_normal((n_envs, *act_shape)) for rng in state.act_rngs])
+        draws = [rng.random((3, n_envs)) for rng in state.action_rngs]
+        noise = np.stack([rng.standard_normal((n_envs, *act_shape)) for rng in state.action_rngs])
         u_term, u_option, u_action = (np.stack([d[i] for d in draws]) for i in range(3))
         option, fired = _choose_options(beta, mu, state.option, state.new_episode, u_term, u_option)
         out["options"][:, t], out["previous"][:, t] = option, state.option
@@ -1255,49 +1079,6 @@ def _update(config: Config, state: _Trials, lrs: list[float], data: Minibatch) -
     return stats
 
 
-def _finish(part: _Group, rollout: dict[str, Any], stats: dict[str, Any]) -> list[Callable[[], None]] | None:
-    """Metrics of the iteration that just ended, the option warnings; the checkpoints (taken now) if one is due."""
-    state = part.state
-    config = state.configs[0]
-    names = metric_names(state.w)
-    state.iteration += 1
-    part.done_this_call += 1
-    now = time.perf_counter()
-    elapsed, part.last_time = now - part.last_time, now
-    for k in range(state.k):
-        recent = [r for _, r, _ in state.episodes[k][-SCORE_WINDOW:]]
-        finished = rollout["finished"][k]
-        row = {
-            "iteration": state.iteration,
-            "global_step": state.global_step,
-            "episodic_return": float(np.mean(finished)) if finished else float("nan"),
-            "score": float(np.mean(recent)) if recent else float("nan"),
-            "episodes": len(state.episodes[k]),
-            "learning_rate": rollout["lrs"][0],
-            "steps_per_second": config.batch_size / elapsed,
-            **{name: float(values[k]) for name, values in stats.items()},
-        }
-        state.metrics[k].append([float(row[name]) for name in names])
-        _warn(state, k, row, float(stats["mean_beta"][k]))
-        if part.folders:
-            for name in names[2:]:
-                if math.isfinite(row[name]):
-                    part.folders[k].writer.add_scalar(f"deep_safe_oc/{name}", row[name], state.global_step)
-    last = state.iteration == config.num_iterations
-    if not part.folders or not (
-        last or state.iteration == part.end or state.iteration % config.checkpoint_every == 0
-    ):
-        return None
-    snapshots = get_snapshots(part.envs)
-    ckpts = [
-        state.checkpoint(k, snapshots[k * state.e : (k + 1) * state.e], finished=last) for k in range(state.k)
-    ]
-    return [
-        functools.partial(folder.write, ckpt, names, ckpt["metrics"].tolist(), _episode_rows(ckpt))
-        for folder, ckpt in zip(part.folders, ckpts, strict=True)
-    ]
-
-
 def _warn(state: _Trials, k: int, row: dict[str, float], mean_beta: float) -> None:
     """Log (once per trial and kind) an option that takes over the steps, or terminations that saturate."""
     config = state.configs[k]
@@ -1310,10 +1091,6 @@ def _warn(state: _Trials, k: int, row: dict[str, float], mean_beta: float) -> No
         if "beta" not in state.warned[k]:
             state.warned[k].add("beta")
             log.warning("%s: the terminations saturate (mean beta %.4f)", where, mean_beta)
-
-
-def _episode_rows(ckpt: dict[str, Any]) -> list[tuple[int, float, int]]:
-    return [(int(s), float(r), int(n)) for s, r, n in ckpt["episodes"].tolist()]
 
 
 # ------------------------------------------------------------------------------------------------- evaluation
