@@ -21,21 +21,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.config import add_config_arguments, config_from_dict, config_to_dict
+from safevar.experiments import psi_runs
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
-from safevar.experiments.safe_ppo_run import _merge, _read_table, load_trial, score_axes, std_axes
+from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, read_table
+from safevar.experiments.psi_runs import merge_point as _merge  # the name write_outputs knows it by
 from safevar.experiments.safe_ppo_run import report_data as _score_report
-from safevar.io import read_json, save_figure, write_json
+from safevar.experiments.safe_ppo_run import score_axes, std_axes
+from safevar.io import read_json, save_figure
 
 NAME = "deep-safe-oc"
-SWEEP_FILE = "sweep.json"
 JOBS_DIR = ".jobs"
 TRIALS_PER_JOB = 20  # trials of one psi train in one process as one batch, up to 20 a job
 
@@ -94,44 +95,13 @@ def trial_dir(out: Path, psi: Psi, trial: int) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from safevar.deep.safe_oc import Config
-    from safevar.experiments import sweep
 
-    out: Path = args.out
-    if args.resume:
-        if not (out / SWEEP_FILE).is_file():
-            raise FileNotFoundError(f"nothing to resume: no {SWEEP_FILE} in {out}")
-        given = [f.name for f in dataclasses.fields(Config) if getattr(args, f.name, None) is not None]
-        if given or args.psi is not None or args.trials is not None:
-            raise ValueError("--resume continues the run as it was configured; pass only --out and --workers")
-        base, psis, trials = read_sweep_file(out)
-    else:
-        if (out / SWEEP_FILE).exists():
-            raise ValueError(
-                f"{out} already holds a run: pass --resume to continue it, or choose another --out"
-            )
-        psis = list(args.psi) if args.psi is not None else [0.0]
-        trials = 1 if args.trials is None else args.trials
-        if trials < 1:
-            raise ValueError(f"--trials must be >= 1, got {trials}")
-        if len({psi_folder(p) for p in psis}) != len(psis):
-            raise ValueError("--psi values must be distinct")
-        for psi in psis:  # validate every config before anything starts
-            config_from_args(Config, args, psi=psi)
-        base = config_from_args(Config, args, psi=psis[0])
-        check(base, base.env, {}, {"trials": trials})  # a bad env fails here
-        write_json(
-            out / SWEEP_FILE,
-            {"algorithm": NAME, "config": config_to_dict(base), "psi": psis, "trials": trials},
-        )
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
-    summary = sweep.run_here(
-        experiment_of(base, psis, trials), out, out / JOBS_DIR, workdir_of=_workdir_of(out),
-        workers=min(workers, len(psis) * -(-trials // TRIALS_PER_JOB)),
+    return psi_runs.run_command(
+        args, Config, read_sweep_file=read_sweep_file, experiment_of=experiment_of, workdir_of=_workdir_of,
+        check=check, print_summary=_print_summary,
+        jobs_at_once=lambda psis, trials: psis * -(-trials // TRIALS_PER_JOB),
+        distinct=psi_folder, record={"algorithm": NAME}, jobs_dir=JOBS_DIR,
     )  # fmt: skip
-    _print_summary(summary)
-    return 0
 
 
 def read_sweep_file(out: Path) -> tuple[Any, list[Psi], int]:
@@ -224,7 +194,7 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
 
 def load_usage(directory: Path, options: int) -> np.ndarray:
     """``[iterations, options]``: each option's share of the steps per iteration, from ``metrics.csv``."""
-    header, metrics = _read_table(directory / "metrics.csv")
+    header, metrics = read_table(directory / "metrics.csv")
     return np.stack([metrics[:, header.index(f"usage_option_{w}")] for w in range(options)], axis=1)
 
 

@@ -20,19 +20,18 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
-from safevar.experiments import point_mass_visits
+from safevar.config import add_config_arguments, config_from_dict, config_to_dict
+from safevar.experiments import point_mass_visits, psi_runs
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
-from safevar.io import read_json, save_figure, write_json
+from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, merge_point
+from safevar.io import read_json, save_figure
 
-SWEEP_FILE = "sweep.json"
 SUMMARY_FILE = "summary.json"
 
 
@@ -63,43 +62,12 @@ def trial_dir(out: Path, psi: float, trial: int) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from safevar.deep.safe_ppo import Config
-    from safevar.experiments import sweep
 
-    out: Path = args.out
-    if args.resume:
-        sweep_path = out / SWEEP_FILE
-        if not sweep_path.is_file():
-            raise FileNotFoundError(f"nothing to resume: no {SWEEP_FILE} in {out}")
-        given = [f.name for f in dataclasses.fields(Config) if getattr(args, f.name, None) is not None]
-        if given or args.psi is not None or args.trials is not None:
-            raise ValueError("--resume continues the run as it was configured; pass only --out and --workers")
-        base, psis, trials = read_sweep_file(out)
-    else:
-        if (out / SWEEP_FILE).exists():
-            raise ValueError(
-                f"{out} already holds a run: pass --resume to continue it, or choose another --out"
-            )
-        psis = list(args.psi) if args.psi is not None else [0.0]
-        trials = 1 if args.trials is None else args.trials
-        if trials < 1:
-            raise ValueError(f"--trials must be >= 1, got {trials}")
-        if len(set(psis)) != len(psis):
-            raise ValueError("--psi values must be distinct")
-        for psi in psis:  # validate every config before anything starts
-            config_from_args(Config, args, psi=psi)
-        base = config_from_args(Config, args, psi=psis[0])
-        check(base, base.env, {}, {"trials": trials})  # a bad env fails here
-        write_json(out / SWEEP_FILE, {"config": config_to_dict(base), "psi": psis, "trials": trials})
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
-
-    summary = sweep.run_here(
-        experiment_of(base, psis, trials), out, out / JOBS_DIR, workdir_of=_workdir_of(out),
-        workers=min(workers, len(psis) * trials),
+    return psi_runs.run_command(
+        args, Config, read_sweep_file=read_sweep_file, experiment_of=experiment_of, workdir_of=_workdir_of,
+        check=check, print_summary=_print_summary, jobs_at_once=lambda psis, trials: psis * trials,
+        jobs_dir=JOBS_DIR,
     )  # fmt: skip
-    _print_summary(summary)
-    return 0
 
 
 def read_sweep_file(out: Path) -> tuple[Any, list[float], int]:
@@ -202,15 +170,6 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
     return arrays, ({"resumed_from_step": resumed} if resumed else {})
 
 
-def _merge(point: Point) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Steps, scores [trials, iterations] and final scores [trials] of a point, over its jobs."""
-    length = min(a["score"].shape[1] for a in point.arrays)
-    steps = point.arrays[0]["steps"][:length]
-    scores = np.concatenate([a["score"][:, :length] for a in point.arrays])
-    finals = np.concatenate([a["final_score"] for a in point.arrays])
-    return steps, scores, finals
-
-
 def write_outputs(
     out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
 ) -> dict:
@@ -222,7 +181,7 @@ def write_outputs(
     curves: dict[Any, tuple[np.ndarray, np.ndarray]] = {}
     only_psi = all(set(p.values) <= {"psi"} for p in points)
     for point in points:
-        steps, scores, finals = _merge(point)
+        steps, scores, finals = merge_point(point)
         trials, length = scores.shape
         key = point.config.psi if only_psi else _label(point.values)
         curves[key] = (steps, scores)
@@ -268,7 +227,7 @@ def _label(values: dict[str, Any]) -> str:
 def report_data(point: Point) -> ReportData:
     """The score per iteration; final: each trial's final score (mean return of its last 100 episodes); on
     FrozenPointMass also the test rollouts' returns and each trial's share of test steps in the frozen region."""
-    steps, scores, finals = _merge(point)
+    steps, scores, finals = merge_point(point)
     rollouts, per_trial = None, {}
     if "test_returns" in point.arrays[0]:
         rollouts = np.concatenate([a["test_returns"] for a in point.arrays])
@@ -320,29 +279,6 @@ ALGORITHM = Algorithm(
 
 
 # -------------------------------------------------------------------------------------------------- summary
-def _read_table(path: Path) -> tuple[list[str], np.ndarray]:
-    import csv
-
-    with open(path, newline="", encoding="utf-8") as handle:
-        rows = list(csv.reader(handle))
-    header, body = rows[0], rows[1:]
-    return header, np.array([[float(v) for v in row] for row in body], np.float64).reshape(-1, len(header))
-
-
-def load_trial(directory: Path) -> dict[str, np.ndarray]:
-    """Steps, score curve and episode returns of one finished trial, from its CSV files."""
-    from safevar.deep.safe_ppo import SCORE_WINDOW
-
-    header, metrics = _read_table(directory / "metrics.csv")
-    _, episodes = _read_table(directory / "episodes.csv")
-    returns = episodes[:, 1]
-    return {
-        "steps": metrics[:, header.index("global_step")],
-        "score": metrics[:, header.index("score")],
-        "final_score": float(np.mean(returns[-SCORE_WINDOW:])) if returns.size else float("nan"),
-    }
-
-
 SAFE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")
 
 

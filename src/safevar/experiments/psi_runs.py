@@ -1,0 +1,117 @@
+"""What the deep agents' train commands (``safevar train safe-ppo``, ``safevar train deep-safe-oc``) share: the
+command itself (:func:`run_command`: start or resume a run of trials per psi in ``--out``, on the local pool of
+:mod:`safevar.experiments.sweep`) and the reading of their trial folders (:func:`read_table`, :func:`load_trial`,
+:func:`merge_point`). Each command's module says what differs: its config class, its ``sweep.json``, its folders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+from collections.abc import Callable, Hashable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safevar.config import config_from_args, config_to_dict
+from safevar.experiments.algorithms import Point
+from safevar.io import write_json
+
+SWEEP_FILE = "sweep.json"
+
+
+def run_command(
+    args: argparse.Namespace,
+    config_class: type,
+    *,
+    read_sweep_file: Callable[[Path], tuple[Any, list[Any], int]],
+    experiment_of: Callable[[Any, list[Any], int], Any],
+    workdir_of: Callable[[Path], Any],
+    check: Callable[[Any, str, dict, dict], None],
+    print_summary: Callable[[dict[str, Any]], None],
+    jobs_at_once: Callable[[int, int], int],
+    distinct: Callable[[Any], Hashable] = lambda psi: psi,
+    record: dict[str, Any] | None = None,
+    jobs_dir: str = ".jobs",
+) -> int:
+    """Start the run ``args`` describe in ``args.out`` (``--psi``, ``--trials`` and the config flags), or with
+    ``--resume`` continue the one there as it was configured; then print its summary.
+
+    ``read_sweep_file(out)`` reads a run's ``(base config, psi values, trials)`` back; ``experiment_of`` makes the
+    one-experiment sweep and ``workdir_of(out)`` its job folders; ``check`` validates the base config before
+    anything is written (a bad env fails there); ``jobs_at_once(psi values, trials)`` caps ``--workers``; two psi
+    values with one ``distinct`` key are refused; ``record`` goes first into ``sweep.json``, before the base
+    config, the psi values and the trials.
+    """
+    from safevar.experiments import sweep
+
+    out: Path = args.out
+    if args.resume:
+        if not (out / SWEEP_FILE).is_file():
+            raise FileNotFoundError(f"nothing to resume: no {SWEEP_FILE} in {out}")
+        given = [f.name for f in dataclasses.fields(config_class) if getattr(args, f.name, None) is not None]
+        if given or args.psi is not None or args.trials is not None:
+            raise ValueError("--resume continues the run as it was configured; pass only --out and --workers")
+        base, psis, trials = read_sweep_file(out)
+    else:
+        if (out / SWEEP_FILE).exists():
+            raise ValueError(
+                f"{out} already holds a run: pass --resume to continue it, or choose another --out"
+            )
+        psis = list(args.psi) if args.psi is not None else [0.0]
+        trials = 1 if args.trials is None else args.trials
+        if trials < 1:
+            raise ValueError(f"--trials must be >= 1, got {trials}")
+        if len({distinct(p) for p in psis}) != len(psis):
+            raise ValueError("--psi values must be distinct")
+        for psi in psis:  # validate every config before anything starts
+            config_from_args(config_class, args, psi=psi)
+        base = config_from_args(config_class, args, psi=psis[0])
+        check(base, base.env, {}, {"trials": trials})  # a bad env fails here
+        contents = {"config": config_to_dict(base), "psi": psis, "trials": trials}
+        write_json(out / SWEEP_FILE, {**(record or {}), **contents})
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    summary = sweep.run_here(
+        experiment_of(base, psis, trials), out, out / jobs_dir, workdir_of=workdir_of(out),
+        workers=min(workers, jobs_at_once(len(psis), trials)),
+    )  # fmt: skip
+    print_summary(summary)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- trial folders
+def read_table(path: Path) -> tuple[list[str], np.ndarray]:
+    """The header and the rows (float64) of a CSV file of numbers (``metrics.csv``, ``episodes.csv``)."""
+    with open(path, newline="", encoding="utf-8") as handle:
+        rows = list(csv.reader(handle))
+    header, body = rows[0], rows[1:]
+    return header, np.array([[float(v) for v in row] for row in body], np.float64).reshape(-1, len(header))
+
+
+def load_trial(directory: Path) -> dict[str, np.ndarray]:
+    """Steps, score curve and final score (mean return of the last 100 episodes) of one finished trial, from its
+    CSV files."""
+    from safevar.deep.batch import SCORE_WINDOW
+
+    header, metrics = read_table(directory / "metrics.csv")
+    _, episodes = read_table(directory / "episodes.csv")
+    returns = episodes[:, 1]
+    return {
+        "steps": metrics[:, header.index("global_step")],
+        "score": metrics[:, header.index("score")],
+        "final_score": float(np.mean(returns[-SCORE_WINDOW:])) if returns.size else float("nan"),
+    }
+
+
+def merge_point(point: Point) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Steps, scores [trials, iterations] and final scores [trials] of a point, over its jobs."""
+    length = min(a["score"].shape[1] for a in point.arrays)
+    steps = point.arrays[0]["steps"][:length]
+    scores = np.concatenate([a["score"][:, :length] for a in point.arrays])
+    finals = np.concatenate([a["final_score"] for a in point.arrays])
+    return steps, scores, finals
