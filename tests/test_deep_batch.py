@@ -11,7 +11,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from safevar.deep.networks import (  # noqa: E402 - after the importorskip
+from deep_helpers import assert_same_run, tiny  # noqa: E402 - after the importorskip
+from safevar.deep.networks import (  # noqa: E402
     BatchedAdam,
     BatchedLinear,
     ParameterBuffer,
@@ -19,7 +20,6 @@ from safevar.deep.networks import (  # noqa: E402 - after the importorskip
 )
 from safevar.deep.safe_ppo import (  # noqa: E402
     CHECKPOINT_NAME,
-    METRICS,
     Config,
     load_checkpoint,
     preset,
@@ -29,29 +29,7 @@ from safevar.deep.safe_ppo import (  # noqa: E402
 
 pytestmark = pytest.mark.deep
 
-TINY = Config(
-    env="Pendulum-v1",
-    total_steps=512,
-    num_envs=2,
-    num_steps=64,
-    num_minibatches=4,
-    update_epochs=2,
-    max_episode_steps=40,  # not a divisor of the 64-step rollouts: kills land mid-episode
-    checkpoint_every=1,
-    tensorboard=False,
-)
-
-
-def assert_same_run(a, b) -> None:
-    """Every parameter, episode and metric (but the wall-clock rate) equal bit for bit."""
-    assert a.parameters.keys() == b.parameters.keys()
-    for key in a.parameters:
-        assert torch.equal(a.parameters[key], b.parameters[key]), key
-    assert np.array_equal(a.episode_returns, b.episode_returns)
-    assert np.array_equal(a.episode_steps, b.episode_steps)
-    for name in METRICS:
-        if name != "steps_per_second":
-            assert np.array_equal(a.metrics[name], b.metrics[name], equal_nan=True), name
+TINY = tiny(Config, env="Pendulum-v1")
 
 
 @pytest.mark.parametrize("env", ["Pendulum-v1", "InvertedPendulum-v5"])

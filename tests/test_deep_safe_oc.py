@@ -12,7 +12,8 @@ import pytest
 
 torch = pytest.importorskip("torch")  # the deep extra; without it these tests are skipped, not broken
 
-from safevar import exact  # noqa: E402 - after the importorskip
+from deep_helpers import assert_same_run, tiny  # noqa: E402 - after the importorskip
+from safevar import exact  # noqa: E402
 from safevar.cli import main  # noqa: E402
 from safevar.deep import safe_oc  # noqa: E402
 from safevar.deep.safe_oc import (  # noqa: E402
@@ -33,18 +34,7 @@ from safevar.tabular import option_model  # noqa: E402
 
 pytestmark = pytest.mark.deep
 
-TINY = Config(
-    env="Pendulum-v1",
-    options=2,
-    total_steps=512,
-    num_envs=2,
-    num_steps=64,
-    num_minibatches=4,
-    update_epochs=2,
-    max_episode_steps=40,  # not a divisor of the 64-step rollouts: kills land mid-episode
-    checkpoint_every=1,
-    tensorboard=False,
-)
+TINY = tiny(Config, env="Pendulum-v1", options=2)
 
 
 class OneHot(gym.ObservationWrapper):
@@ -74,18 +64,6 @@ for _id, _make in (
 ):
     if _id not in gym.registry:
         gym.register(_id, entry_point=_make, max_episode_steps=100)
-
-
-def assert_same_run(a, b) -> None:
-    """Every parameter, episode and metric (but the wall-clock rate) equal bit for bit."""
-    assert a.parameters.keys() == b.parameters.keys()
-    for key in a.parameters:
-        assert torch.equal(a.parameters[key], b.parameters[key]), key
-    assert np.array_equal(a.episode_returns, b.episode_returns)
-    assert np.array_equal(a.episode_steps, b.episode_steps)
-    for name in a.metrics:
-        if name != "steps_per_second":
-            assert np.array_equal(a.metrics[name], b.metrics[name], equal_nan=True), name
 
 
 # ----------------------------------------------------------------------------------------------- option maths

@@ -12,7 +12,8 @@ import pytest
 
 torch = pytest.importorskip("torch")  # the deep extra; without it these tests are skipped, not broken
 
-from safevar import exact  # noqa: E402 - after the importorskip
+from deep_helpers import assert_same_run  # noqa: E402 - after the importorskip
+from safevar import exact  # noqa: E402
 from safevar.cli import main  # noqa: E402
 from safevar.deep import safe_oc  # noqa: E402
 from safevar.deep.safe_oc import CHECKPOINT_NAME, Config, load_checkpoint, train, train_batch  # noqa: E402
@@ -33,18 +34,6 @@ MINATAR = Config(
     checkpoint_every=1,
     tensorboard=False,
 )
-
-
-def assert_same_run(a, b) -> None:
-    """Every parameter, episode and metric (but the wall-clock rate) equal bit for bit."""
-    assert a.parameters.keys() == b.parameters.keys()
-    for key in a.parameters:
-        assert torch.equal(a.parameters[key], b.parameters[key]), key
-    assert np.array_equal(a.episode_returns, b.episode_returns)
-    assert np.array_equal(a.episode_steps, b.episode_steps)
-    for name in a.metrics:
-        if name != "steps_per_second":
-            assert np.array_equal(a.metrics[name], b.metrics[name], equal_nan=True), name
 
 
 def nets_of(config: Config, result, obs_shape: tuple[int, ...], n_actions: int) -> safe_oc.Networks:

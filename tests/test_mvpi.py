@@ -13,7 +13,8 @@ from safevar.maths import mvpi_reward
 
 torch = pytest.importorskip("torch")
 
-from safevar.cli import main  # noqa: E402 - after the importorskip
+from deep_helpers import tiny  # noqa: E402 - after the importorskip
+from safevar.cli import main  # noqa: E402
 from safevar.deep import safe_ppo  # noqa: E402
 from safevar.deep.safe_ppo import Config, train, train_batch  # noqa: E402
 from safevar.deep.wrappers import ActionNoise, with_action_noise  # noqa: E402
@@ -21,17 +22,7 @@ from safevar.deep.wrappers import ActionNoise, with_action_noise  # noqa: E402
 pytestmark = pytest.mark.deep
 
 POINT_MASS = "safevar/FrozenPointMass-v0"
-TINY = Config(
-    env=POINT_MASS,
-    total_steps=512,
-    num_envs=2,
-    num_steps=64,
-    num_minibatches=4,
-    update_epochs=2,
-    max_episode_steps=40,
-    checkpoint_every=1,
-    tensorboard=False,
-)
+TINY = tiny(Config, env=POINT_MASS)
 
 
 # ------------------------------------------------------------------------------------------------------ maths
@@ -253,4 +244,6 @@ psi = [0.0, 0.2]
     assert row["test_return_mean"] == pytest.approx(arrays["test_returns"].mean())
     capsys.readouterr()
     assert main(["report", str(out), "--reps", "100", "--mv-lambda", "0.5"]) == 0
-    assert "Risk and return of the final policies (3 test episodes per trial" in (out / "report.md").read_text()
+    assert (
+        "Risk and return of the final policies (3 test episodes per trial" in (out / "report.md").read_text()
+    )

@@ -12,7 +12,8 @@ import pytest
 
 torch = pytest.importorskip("torch")  # the deep extra; without it these tests are skipped, not broken
 
-from safevar.cli import main  # noqa: E402 - after the importorskip
+from deep_helpers import tiny  # noqa: E402 - after the importorskip
+from safevar.cli import main  # noqa: E402
 from safevar.deep.safe_ppo import (  # noqa: E402
     CHECKPOINT_NAME,
     METRICS,
@@ -26,18 +27,7 @@ from safevar.deep.safe_ppo import (  # noqa: E402
 
 pytestmark = pytest.mark.deep
 
-# A tiny budget: 2 envs x 64 steps, 4 iterations, a few seconds per run.
-TINY = Config(
-    env="Pendulum-v1",
-    total_steps=512,
-    num_envs=2,
-    num_steps=64,
-    num_minibatches=4,
-    update_epochs=2,
-    max_episode_steps=50,
-    checkpoint_every=1,
-    tensorboard=False,
-)
+TINY = tiny(Config, env="Pendulum-v1", max_episode_steps=50)  # 2 envs x 64 steps, 4 iterations
 
 
 # ------------------------------------------------------------------------------------------------- advantages
