@@ -1,4 +1,14 @@
-"""Running a batch of trials as pipelined groups, and resuming it: the plumbing every batched deep agent shares.
+"""The batch driver every batched deep agent shares: running K trials as pipelined groups, saving and resuming them.
+
+:func:`train_batch` is an agent's ``train_batch``: it checks that the configs of a batch differ only in ``psi`` and
+``seed`` (:func:`check_batch`) and that every trial has its own run folder, loads the checkpoints to resume (each
+config must equal its checkpoint's; :func:`load_for_resume`), brings lagging trials up to the others
+(:func:`catch_up`), builds the groups and runs them (:func:`run_pipelined`) and returns each trial's
+:class:`TrialResult`. What every agent keeps per trial beside its networks (random streams, normalisers, episode
+counters, episodes, metrics) and its checkpoint layout are :class:`Trials`; one group's vector env, run folders,
+metrics rows, TensorBoard scalars and checkpoint writes, and the restore of the envs' snapshots (:func:`restore`),
+are :class:`TrialGroup`. An agent subclasses these two with only what differs: how to build its state, one rollout,
+one update, what else a checkpoint holds.
 
 An agent splits its K trials into groups (each group: one vector env, one set of batched networks) that implement
 :class:`Group`; :func:`run_pipelined` steps one group's envs in the main thread while the previous group learns in a
