@@ -1,7 +1,8 @@
 """What the deep agents' train commands (``safevar train safe-ppo``, ``safevar train deep-safe-oc``) share: the
 command itself (:func:`run_command`: start or resume a run of trials per psi in ``--out``, on the local pool of
-:mod:`safevar.experiments.sweep`) and the reading of their trial folders (:func:`read_table`, :func:`load_trial`,
-:func:`merge_point`). Each command's module says what differs: its config class, its ``sweep.json``, its folders.
+:mod:`safevar.experiments.sweep`), the collecting of a finished run for ``safevar report`` (:func:`collect_run`) and
+the reading of their trial folders (:func:`read_table`, :func:`load_trial`, :func:`merge_point`). Each command's
+module says what differs: its config class, its ``sweep.json``, its folders.
 """
 
 from __future__ import annotations
@@ -82,6 +83,27 @@ def run_command(
     )  # fmt: skip
     print_summary(summary)
     return 0
+
+
+def collect_run(
+    out: Path,
+    experiment: Any,
+    workdir_of: Callable[[Path], Any],
+    jobs_dir: str = ".jobs",
+) -> list[Point]:
+    """The points of the finished run ``experiment`` in ``out`` (its job files), for ``safevar report``; a one-line
+    ValueError naming the first unfinished job if any has not finished."""
+    from safevar.experiments import sweep
+    from safevar.experiments.jobs import DONE
+
+    jobs = sweep.plan(experiment, out, workdir_of=workdir_of(out), state_root=out / jobs_dir)
+    missing = [job.id for job, state in jobs if not (state / DONE).is_file()]
+    if missing:
+        raise ValueError(
+            f"{out}: {len(missing)} of {len(jobs)} jobs have not finished (first: {missing[0]}); "
+            f"see safevar status {out}"
+        )
+    return sweep.collect(experiment, jobs)
 
 
 # ------------------------------------------------------------------------------------------- trial folders

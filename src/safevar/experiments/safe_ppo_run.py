@@ -101,21 +101,10 @@ def _workdir_of(out: Path) -> Any:
 def read_run(out: Path) -> tuple[str, list[Point]] | None:
     """The points of a finished ``train safe-ppo`` directory (its ``sweep.json`` and job files), for ``safevar
     report``; None when ``out`` is not one."""
-    from safevar.experiments import sweep
-    from safevar.experiments.jobs import DONE
-
     if not (out / SWEEP_FILE).is_file():
         return None
     base, psis, trials = read_sweep_file(out)
-    experiment = experiment_of(base, psis, trials)
-    jobs = sweep.plan(experiment, out, workdir_of=_workdir_of(out), state_root=out / JOBS_DIR)
-    missing = [job.id for job, state in jobs if not (state / DONE).is_file()]
-    if missing:
-        raise ValueError(
-            f"{out}: {len(missing)} of {len(jobs)} trials have not finished (first: {missing[0]}); "
-            f"see safevar status {out}"
-        )
-    return base.env, sweep.collect(experiment, jobs)
+    return base.env, psi_runs.collect_run(out, experiment_of(base, psis, trials), _workdir_of, JOBS_DIR)
 
 
 # ------------------------------------------------------------------------------- the algorithm, for the sweeps
