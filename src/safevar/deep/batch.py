@@ -234,6 +234,59 @@ class Trials:
         self.global_step = 0
         self.obs_raw = np.zeros((self.k, self.e, *obs_shape))
 
+    # ------------------------------------------------------------------------- the rollout's bookkeeping
+    def step(self, envs: Any, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Step ``envs`` (all ``K * E`` of them) with ``actions``; count the steps and each episode's raw return and
+        length; update the observation statistics with the new observations.
+
+        Returns ``raw_next [K, E, *obs]``, ``reward [K, E]`` (times ``reward_scale``), ``terminated``,
+        ``truncated`` and ``done`` (``[K, E]``) and the envs' ``info``.
+        """
+        config = self.configs[0]
+        raw_next, reward, terminated, truncated, info = envs.step(actions)
+        raw_next = raw_next.reshape(self.obs_raw.shape)
+        reward = reward.reshape(self.k, self.e)
+        terminated = terminated.reshape(self.k, self.e)
+        truncated = truncated.reshape(self.k, self.e)
+        self.global_step += self.e
+        self.episode_return += reward
+        self.episode_length += 1
+        done = terminated | truncated
+        if config.reward_scale != 1.0:
+            reward = reward * config.reward_scale
+        if self.obs_rms is not None:
+            self.obs_rms.update(raw_next)
+        return raw_next, reward, terminated, truncated, done, info
+
+    def normalise_reward(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """One step's rewards ``[K, E]`` divided by the running std of each trial's discounted return (reset where
+        an episode ended), clipped to ``[-clip_reward, clip_reward]``."""
+        config = self.configs[0]
+        self.discounted_return = self.discounted_return * config.gamma + reward
+        self.return_rms.update(self.discounted_return)
+        scale = np.sqrt(self.return_rms.var[:, None] + 1e-8)
+        self.discounted_return[done] = 0.0
+        return np.clip(reward / scale, -config.clip_reward, config.clip_reward)
+
+    def final_obs(self, truncated: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        """``[K, E, *obs]``: the normalised final observations of the episodes truncated at this step (read only
+        where ``truncated``), from the vector env's ``info["final_obs"]``."""
+        final = np.zeros(self.obs_raw.shape)
+        for j in np.flatnonzero(truncated):
+            final[j // self.e, j % self.e] = info["final_obs"][j]
+        return normalise_obs(final, self.obs_rms, self.configs[0].clip_obs)
+
+    def end_episodes(self, done: np.ndarray, finished: list[list[float]]) -> None:
+        """Record the episodes that ended at this step (``done [K, E]``; their raw returns also go to
+        ``finished[k]``) and restart their counters."""
+        for k, i in zip(*np.nonzero(done), strict=True):
+            ret, length = float(self.episode_return[k, i]), int(self.episode_length[k, i])
+            self.episodes[k].append((self.global_step, ret, length))
+            finished[k].append(ret)
+        self.episode_return[done] = 0.0
+        self.episode_length[done] = 0
+
+    # ------------------------------------------------------------------------------ what an agent supplies
     def save(self, k: int) -> dict[str, Any]:
         """Trial k's networks and optimiser state (and anything else of the agent's), for its checkpoint."""
         raise NotImplementedError

@@ -807,40 +807,16 @@ def _rollout(part: _Group) -> dict[str, Any]:
             action = _sample(_softmax(chosen), u_action)
             env_action = action.reshape(-1)
         out["actions"][:, t] = action
-        raw_next, reward, terminated, truncated, info = envs.step(env_action)
-        raw_next = raw_next.reshape(k_trials, n_envs, *obs_shape)
-        reward = reward.reshape(k_trials, n_envs)
-        terminated = terminated.reshape(k_trials, n_envs)
-        truncated = truncated.reshape(k_trials, n_envs)
-        state.global_step += n_envs
-        state.episode_return += reward
-        state.episode_length += 1
-        done = terminated | truncated
-        if config.reward_scale != 1.0:
-            reward = reward * config.reward_scale
+        # counts the steps and episodes, scales the rewards, updates the observation statistics
+        raw_next, reward, terminated, truncated, done, info = state.step(envs, env_action)
         if state.return_rms is not None:
-            state.discounted_return = state.discounted_return * config.gamma + reward
-            state.return_rms.update(state.discounted_return)
-            scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
-            reward = np.clip(reward / scale, -config.clip_reward, config.clip_reward)
-            state.discounted_return[done] = 0.0
+            reward = state.normalise_reward(reward, done)
         out["rewards"][:, t] = reward
         out["terminated"][:, t] = terminated
-        if state.obs_rms is not None:
-            state.obs_rms.update(raw_next)
         if truncated.any():
-            final = np.zeros((k_trials, n_envs, *obs_shape))
-            for j in np.flatnonzero(truncated):
-                final[j // n_envs, j % n_envs] = info["final_obs"][j]
-            normalised = normalise_obs(final, state.obs_rms, config.clip_obs)
-            out["final_obs"][:, t][truncated] = normalised[truncated]
+            out["final_obs"][:, t][truncated] = state.final_obs(truncated, info)[truncated]
             out["truncated"][:, t] = truncated
-        for k, i in zip(*np.nonzero(done), strict=True):
-            ret, length = float(state.episode_return[k, i]), int(state.episode_length[k, i])
-            state.episodes[k].append((state.global_step, ret, length))
-            out["finished"][k].append(ret)
-        state.episode_return[done] = 0.0
-        state.episode_length[done] = 0
+        state.end_episodes(done, out["finished"])
         state.option, state.new_episode = option, done  # the option resets where an episode ended
         state.obs_raw = raw_next
         obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)

@@ -582,38 +582,16 @@ def _rollout(part: _Group) -> dict[str, Any]:
         noise = np.stack([rng.standard_normal((n_envs, act_dim)) for rng in state.action_rngs])
         action = mean + std * noise
         out["actions"][:, t] = action
-        raw_next, reward, terminated, truncated, info = envs.step(
-            np.clip(action, low, high).reshape(k_trials * n_envs, act_dim)
-        )
-        raw_next = raw_next.reshape(k_trials, n_envs, obs_dim)
-        reward = reward.reshape(k_trials, n_envs)
-        terminated = terminated.reshape(k_trials, n_envs)
-        truncated = truncated.reshape(k_trials, n_envs)
-        state.global_step += n_envs
-        state.episode_return += reward
-        state.episode_length += 1
-        done = terminated | truncated
-        if config.reward_scale != 1.0:
-            reward = reward * config.reward_scale
+        raw_next, reward, terminated, truncated, done, info = state.step(
+            envs, np.clip(action, low, high).reshape(k_trials * n_envs, act_dim)
+        )  # counts the steps and episodes, scales the rewards, updates the observation statistics
         out["rewards"][:, t] = reward  # normalised after the rollout (below), once MVPI's y is known
         out["terminated"][:, t] = terminated
         dones[:, t] = done
-        if state.obs_rms is not None:
-            state.obs_rms.update(raw_next)
         if truncated.any():
-            final = np.zeros((k_trials, n_envs, obs_dim))
-            for j in np.flatnonzero(truncated):
-                final[j // n_envs, j % n_envs] = info["final_obs"][j]
-            out["final_obs"][:, t][truncated] = normalise_obs(final, state.obs_rms, config.clip_obs)[
-                truncated
-            ]
+            out["final_obs"][:, t][truncated] = state.final_obs(truncated, info)[truncated]
             out["truncated"][:, t] = truncated
-        for k, i in zip(*np.nonzero(done), strict=True):
-            ret, length = float(state.episode_return[k, i]), int(state.episode_length[k, i])
-            state.episodes[k].append((state.global_step, ret, length))
-            out["finished"][k].append(ret)
-        state.episode_return[done] = 0.0
-        state.episode_length[done] = 0
+        state.end_episodes(done, out["finished"])
         state.obs_raw = raw_next
         obs = normalise_obs(raw_next, state.obs_rms, config.clip_obs)
     part.obs = obs
@@ -622,17 +600,8 @@ def _rollout(part: _Group) -> dict[str, Any]:
         out["rewards"] = mvpi_reward(out["rewards"], y, config.mv_lambda)
     if state.return_rms is not None:
         for t in range(steps):  # step by step, in the order the rewards came (as it ran inside the loop)
-            out["rewards"][:, t] = _normalise_reward(state, config, out["rewards"][:, t], dones[:, t])
+            out["rewards"][:, t] = state.normalise_reward(out["rewards"][:, t], dones[:, t])
     return out
-
-
-def _normalise_reward(state: _Trials, config: Config, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
-    """One step's rewards ``[K, E]`` divided by the running std of each trial's discounted return, clipped."""
-    state.discounted_return = state.discounted_return * config.gamma + reward
-    state.return_rms.update(state.discounted_return)
-    scale = np.sqrt(state.return_rms.var[:, None] + 1e-8)
-    state.discounted_return[done] = 0.0
-    return np.clip(reward / scale, -config.clip_reward, config.clip_reward)
 
 
 def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
