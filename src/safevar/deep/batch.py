@@ -197,7 +197,9 @@ class TrialResult:
 class Trials:
     """What every agent keeps for its K trials beside its networks: per-trial random streams (one for acting, one
     for the minibatch order, both spawned from ``numpy.random.SeedSequence(seed)``), observation and return
-    normalisers, per-env episode counters, the episodes and metrics so far, the iteration and step counters.
+    normalisers, per-env episode counters, the episodes and metrics so far, the iteration and step counters; and
+    the bookkeeping of every env step of a rollout (:meth:`step`, :meth:`normalise_reward`, :meth:`final_obs`,
+    :meth:`end_episodes`).
 
     An agent subclasses it with its networks and says what else a checkpoint holds: :meth:`save` / :meth:`load`
     (networks, optimiser, anything of its own), :meth:`parameters` (the :class:`TrialResult`'s), the per-env arrays
