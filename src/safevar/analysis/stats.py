@@ -76,7 +76,8 @@ def _resample(x: NDArray[np.float64], reps: int, rng: np.random.Generator) -> ND
 def _interval(samples: NDArray[np.float64], confidence: float, point: float) -> tuple[float, float]:
     """The bias-corrected percentile interval: the percentiles ``Phi(2 z0 -+ z)`` of the bootstrap samples, with
     ``z0 = Phi^-1(fraction of samples below the point estimate)`` and ``z = Phi^-1(1 - (1 - confidence) / 2)``;
-    ``z0 = 0`` gives the plain percentile interval."""
+    ``z0 = 0`` gives the plain percentile interval. Non-finite samples are dropped; with none left, or a non-finite
+    point, the interval is NaN."""
     normal = statistics.NormalDist()
     samples = samples[np.isfinite(samples)]
     n = samples.size
@@ -135,9 +136,9 @@ def std_ratio(
     x, y = _trials(x), _trials(y)
     rng = np.random.default_rng(seed)
     point = spread(y) / spread(x)
-    with np.errstate(divide="ignore", invalid="ignore"):  # a resample of identical trials has std 0
+    # a resample of identical trials has std 0: its ratio is not finite, and _interval drops it
+    with np.errstate(divide="ignore", invalid="ignore"):
         samples = _resampled_spreads(y, reps, rng) / _resampled_spreads(x, reps, rng)
-    samples = samples[np.isfinite(samples)]
     return Estimate(float(point), *_interval(samples, confidence, float(point)))
 
 
