@@ -336,3 +336,10 @@ def test_cli_rejects_a_discrete_env_before_writing_anything(tmp_path, capsys):
     out = tmp_path / "run"
     assert "Box" in _one_line_error(capsys, ["train", "safe-ppo", "--env", "CartPole-v1", "--out", str(out)])
     assert not out.exists()
+
+
+def test_cli_rejects_zero_workers_before_writing_anything(tmp_path, capsys):
+    out = tmp_path / "run"
+    err = _one_line_error(capsys, ["train", "safe-ppo", "--out", str(out), *SWEEP_FLAGS, "--workers", "0"])
+    assert "--workers must be >= 1" in err
+    assert not out.exists()

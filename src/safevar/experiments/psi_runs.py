@@ -50,6 +50,9 @@ def run_command(
     from safevar.experiments import sweep
 
     out: Path = args.out
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:  # checked before anything is written
+        raise ValueError(f"--workers must be >= 1, got {workers}")
     if args.resume:
         if not (out / SWEEP_FILE).is_file():
             raise FileNotFoundError(f"nothing to resume: no {SWEEP_FILE} in {out}")
@@ -74,9 +77,6 @@ def run_command(
         check(base, base.env, {}, {"trials": trials})  # a bad env fails here
         contents = {"config": config_to_dict(base), "psi": psis, "trials": trials}
         write_json(out / SWEEP_FILE, {**(record or {}), **contents})
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
     summary = sweep.run_here(
         experiment_of(base, psis, trials), out, out / jobs_dir, workdir_of=workdir_of(out),
         workers=min(workers, jobs_at_once(len(psis), trials)),
