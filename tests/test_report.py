@@ -187,3 +187,21 @@ def test_the_risk_table_and_the_trade_off_figure_hold_the_rollouts_statistics(tm
     assert expected.sharpe.text(2) in row
     assert main(["report", str(out), "--mv-lambda", "-1"]) == 2
     assert "--mv-lambda must be >= 0" in capsys.readouterr().err
+
+
+def test_label_offsets_move_overlapping_labels_apart():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safevar.experiments.report import label_offsets
+
+    fig, ax = plt.subplots()
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 100)
+    labels = [("lambda=1", 50.0, 50.0), ("lambda=2", 50.5, 50.2), ("far away", 5.0, 90.0)]
+    offsets = label_offsets(ax, labels, fontsize=7)
+    plt.close(fig)
+    assert offsets[0] == 4.0 and offsets[2] == 4.0  # nothing to avoid
+    assert offsets[1] <= 4.0 - 1.3 * 7  # moved down at least one line below the first

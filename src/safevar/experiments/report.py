@@ -314,6 +314,7 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
     from safevar.analysis.plots import colour
 
     fig, ax = plt.subplots(figsize=(7.5, 5))
+    labels: list[tuple[str, float, float]] = []
     for i, (section, risks) in enumerate(sections):
         xs, ys = [], []
         for name, entry in risks.items():
@@ -321,11 +322,14 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
             x, y = rr.within_std, rr.mean
             ax.errorbar([x.value], [y.value], xerr=[[x.value - x.low], [x.high - x.value]],
                         yerr=[[y.value - y.low], [y.high - y.value]], fmt="o", color=colour(i), capsize=3)  # fmt: skip
-            ax.annotate(name, (x.value, y.value), textcoords="offset points", xytext=(5, 4), fontsize=7)
+            labels.append((name, x.value, y.value))
             xs.append(x.value)
             ys.append(y.value)
         name = section.name if section.name == section.algorithm else f"{section.name} ({section.algorithm})"
         ax.plot(xs, ys, color=colour(i), alpha=0.6, label=name)
+    ax.autoscale_view()
+    for (name, x, y), dy in zip(labels, label_offsets(ax, labels, fontsize=7), strict=True):
+        ax.annotate(name, (x, y), textcoords="offset points", xytext=(5, dy), fontsize=7)
     envs = ", ".join(sorted({section.env for section, _ in sections}))
     ax.set_title(f"Risk against return on {envs}: final policies' test rollouts")
     ax.set_xlabel("within-policy std of the test return (lower is safer)")
@@ -333,6 +337,24 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
     ax.legend(fontsize="small", title="95% bootstrap intervals over trials")
     ax.grid(alpha=0.3)
     save_figure(fig, path)
+
+
+def label_offsets(ax: Any, labels: list[tuple[str, float, float]], fontsize: float = 7) -> list[float]:
+    """Vertical offsets (points) for labels placed right of their data points, moved down one line at a time
+    until no label's box overlaps one placed before it (the boxes' widths estimated from the text length)."""
+    scale = ax.figure.dpi / 72.0  # display pixels per point
+    height, placed, offsets = 1.3 * fontsize * scale, [], []
+    for name, x, y in labels:
+        px, py = ax.transData.transform((x, y))
+        left, width = px + 5 * scale, 0.6 * fontsize * len(name) * scale
+        dy = 4.0
+        while any(
+            left < r and lo < left + width and abs(py + dy * scale - b) < height for lo, r, b in placed
+        ):
+            dy -= 1.3 * fontsize
+        placed.append((left, left + width, py + dy * scale))
+        offsets.append(dy)
+    return offsets
 
 
 def _draw(points: list, estimates: dict, section: Section, figures: Path, stem: str, reps: int) -> None:
