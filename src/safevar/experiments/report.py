@@ -329,7 +329,7 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
         ax.plot(xs, ys, color=colour(i), alpha=0.6, label=name)
     ax.autoscale_view()
     for (name, x, y), dy in zip(labels, label_offsets(ax, labels, fontsize=7), strict=True):
-        ax.annotate(name, (x, y), textcoords="offset points", xytext=(5, dy), fontsize=7)
+        ax.annotate(name, (x, y), textcoords="offset points", xytext=(LABEL_OFFSET[0], dy), fontsize=7)
     envs = ", ".join(sorted({section.env for section, _ in sections}))
     ax.set_title(f"Risk against return on {envs}: final policies' test rollouts")
     ax.set_xlabel("within-policy std of the test return (lower is safer)")
@@ -339,19 +339,23 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
     save_figure(fig, path)
 
 
+LABEL_OFFSET = (5.0, 4.0)  # points right of and above its data point, where a point's label goes first
+
+
 def label_offsets(ax: Any, labels: list[tuple[str, float, float]], fontsize: float = 7) -> list[float]:
     """Vertical offsets (points) for labels placed right of their data points, moved down one line at a time
     until no label's box overlaps one placed before it (the boxes' widths estimated from the text length)."""
     scale = ax.figure.dpi / 72.0  # display pixels per point
-    height, placed, offsets = 1.3 * fontsize * scale, [], []
+    line = 1.3 * fontsize  # a line of text, in points
+    placed, offsets = [], []
     for name, x, y in labels:
         px, py = ax.transData.transform((x, y))
-        left, width = px + 5 * scale, 0.6 * fontsize * len(name) * scale
-        dy = 4.0
+        left, width = px + LABEL_OFFSET[0] * scale, 0.6 * fontsize * len(name) * scale
+        dy = LABEL_OFFSET[1]
         while any(
-            left < r and lo < left + width and abs(py + dy * scale - b) < height for lo, r, b in placed
+            left < r and lo < left + width and abs(py + dy * scale - b) < line * scale for lo, r, b in placed
         ):
-            dy -= 1.3 * fontsize
+            dy -= line
         placed.append((left, left + width, py + dy * scale))
         offsets.append(dy)
     return offsets
