@@ -289,7 +289,7 @@ def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -
     fig = score_figure(curves, env_id)
     ax = fig.axes[0]
     ax.set_title(f"Fig. 3, Safe PPO on {env_id}: score, mean \u00b11 std across trials")
-    inset = ax.inset_axes([0.62, 0.08, 0.35, 0.36])
+    inset = ax.inset_axes([0.62, 0.13, 0.35, 0.32])
     values = [row["averaged_across_trial_std"] for row in per_psi]
     colours = [_colour(row["psi"], [r["psi"] for r in per_psi]) for row in per_psi]
     bars = inset.bar(range(len(values)), values, color=colours)
