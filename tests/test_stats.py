@@ -24,6 +24,15 @@ def test_brown_forsythe_is_levenes_test_with_medians():
     assert stats.brown_forsythe(B, A).p_less == pytest.approx(1 - ref.pvalue / 2, rel=1e-10)
 
 
+def test_brown_forsythe_is_undefined_with_two_trials_per_group_even_after_rounding():
+    # |0.1 - 0.4| and |0.7 - 0.4| differ in their last bits: a pooled variance of ~1e-32, once read as F = 3e30
+    assert stats.deviations([0.1, 0.7])[0] != stats.deviations([0.1, 0.7])[1]
+    for x, y in [([0.1, 0.7], [0.3, 1.1]), ([1.0, 3.0], [2.0, 2.5]), ([2406.3, 1790.1], [2809.5, 1251.7])]:
+        test = stats.brown_forsythe(x, y)
+        assert math.isnan(test.statistic) and math.isnan(test.p_two_sided) and math.isnan(test.p_less)
+    assert not math.isnan(stats.brown_forsythe([0.1, 0.7, 0.2], [0.3, 1.1, 0.5]).p_less)
+
+
 def test_brown_forsythe_on_curves_uses_one_deviation_per_trial():
     x = np.array([[0.0, 2.0], [2.0, 4.0], [4.0, 0.0]])  # medians per column 2, 2
     np.testing.assert_allclose(stats.deviations(x), [1.0, 1.0, 2.0])

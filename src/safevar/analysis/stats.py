@@ -169,7 +169,9 @@ def brown_forsythe(x: ArrayLike, y: ArrayLike) -> SpreadTest:
     zx, zy = deviations(x), deviations(y)
     nx, ny = zx.size, zy.size
     pooled = (((zx - zx.mean()) ** 2).sum() + ((zy - zy.mean()) ** 2).sum()) / (nx + ny - 2)
-    if not pooled > 0:  # e.g. two trials per group: their deviations from the median are equal
+    # e.g. two trials per group: their deviations from the median are equal, up to the rounding of the inputs
+    scale = max(float(np.max(np.abs(x))), float(np.max(np.abs(y))))
+    if not pooled > (1e3 * np.finfo(float).eps * scale) ** 2:
         return SpreadTest(float("nan"), float("nan"), float("nan"))
     t = (zx.mean() - zy.mean()) / math.sqrt(pooled * (1 / nx + 1 / ny))
     df = nx + ny - 2
