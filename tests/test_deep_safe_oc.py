@@ -486,6 +486,12 @@ def test_cli_train_evaluate_resume_and_report_layout(tmp_path, capsys):
 
     section = _run_section(out)  # safevar report reads it with this algorithm (before Safe PPO's same layout)
     assert section is not None and section.algorithm == "deep-safe-oc" and len(section.points) == 2
+    # ... with each trial's evaluation episodes from evaluation.json as the test rollouts (the risk table)
+    returns = {row["trial"]: row["returns"] for row in record["trials"]}
+    for (_, data), folder_name in zip(section.points, ("psi-0", "psi-0_0.1"), strict=True):
+        np.testing.assert_array_equal(data.rollouts, [returns[f"{folder_name}/trial-{k}"] for k in (0, 1)])
+    (out / "evaluation.json").rename(tmp_path / "moved.json")
+    assert all(data.rollouts is None for _, data in _run_section(out).points)
 
 
 def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):

@@ -89,6 +89,7 @@ def evaluate_run(
                 "mean": float(np.mean(returns)),
                 "std": float(np.std(returns)),
                 "cvar_10": cvar(returns, CVAR_ALPHA),
+                "returns": [float(r) for r in returns],
             }
         )
     per_psi = []
@@ -112,6 +113,7 @@ def evaluate_run(
         "deterministic": deterministic,
         "std": "std over the evaluation episodes (ddof=0); std_across_trials: sample std of the trial means",
         "cvar_10": "mean of the worst 10% of the episodic returns (safevar.analysis.risk.cvar)",
+        "returns": "each evaluation episode's raw return, in the order they ended (safevar report reads them)",
         "trials": rows,
         "per_psi": per_psi,
     }

@@ -103,7 +103,37 @@ def collect_run(
             f"{out}: {len(missing)} of {len(jobs)} jobs have not finished (first: {missing[0]}); "
             f"see safevar status {out}"
         )
-    return sweep.collect(experiment, jobs)
+    return with_evaluation(out, sweep.collect(experiment, jobs), jobs)
+
+
+def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]) -> list[Point]:
+    """``points`` with each trial's evaluation episodes (``test_returns [trials, episodes]`` in its job's arrays)
+    from ``out/evaluation.json`` (``safevar evaluate``), where that file has every trial of a point with the same
+    number of episodes; the other points, and every point when there is no such file, are returned as they are."""
+    import json
+
+    path = out / "evaluation.json"
+    if not path.is_file():
+        return points
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))["trials"]
+        found = {row["trial"]: np.asarray(row["returns"], np.float64) for row in rows if "returns" in row}
+    except (ValueError, KeyError, TypeError) as bad:
+        raise ValueError(f"{path}: not an evaluation file of safevar evaluate ({bad})") from None
+    result = []
+    for point in points:
+        mine = sorted((job for job, _ in jobs if job.point == point.index), key=lambda job: job.trials)
+        folders = [
+            [str((Path(job.workdir) / f"trial-{k}").relative_to(out)) for k in job.trials] for job in mine
+        ]
+        episodes = {found[f].size if f in found else 0 for trials in folders for f in trials}
+        if len(mine) != len(point.arrays) or len(episodes) != 1 or 0 in episodes:
+            result.append(point)
+            continue
+        arrays = [{**a, "test_returns": np.stack([found[f] for f in trials])}
+                  for a, trials in zip(point.arrays, folders, strict=True)]  # fmt: skip
+        result.append(dataclasses.replace(point, arrays=arrays))
+    return result
 
 
 # ------------------------------------------------------------------------------------------- trial folders

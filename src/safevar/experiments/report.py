@@ -6,7 +6,8 @@ A ``DIR`` is a sweep directory (every experiment in it), a ``safevar train safe-
 stratified bootstrap 95% intervals, the across-trial std with its interval, and the within-policy std and CVaR of
 the test rollouts where the algorithm has them; then each point with psi > 0 against the point with psi = 0 and
 the same other values: the ratio of the stds, a Brown-Forsythe test of 'psi lowers the spread' and the
-probability of improvement. Where the final policies have test rollouts (Safe PPO on FrozenPointMass), a risk
+probability of improvement. Where the final policies have test rollouts (Safe PPO on FrozenPointMass, the
+evaluation episodes of ``safevar evaluate`` in a deep ``train`` directory's ``evaluation.json``), a risk
 table per experiment (test mean, within-policy std, CVaR, across-trial std, Sharpe ratio, with ``--mv-lambda L``
 the mean-variance objective J, and the algorithm's per-trial figures such as the frozen share), each with its
 bootstrap interval, and ``tradeoff.png``, every experiment's (std, mean) points as a curve. Figures (PNG, in
