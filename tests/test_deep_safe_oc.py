@@ -492,6 +492,9 @@ def test_cli_train_evaluate_resume_and_report_layout(tmp_path, capsys):
         np.testing.assert_array_equal(data.rollouts, [returns[f"{folder_name}/trial-{k}"] for k in (0, 1)])
     (out / "evaluation.json").rename(tmp_path / "moved.json")
     assert all(data.rollouts is None for _, data in _run_section(out).points)
+    (out / "evaluation.json").write_text('{"trials": 3}')
+    with pytest.raises(ValueError, match="not an evaluation file"):
+        _run_section(out)
 
 
 def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys):
