@@ -19,6 +19,7 @@ import numpy as np
 from safevar.io import write_json
 
 CVAR_ALPHA = 0.1
+EVALUATION_FILE = "evaluation.json"  # in the run directory; safevar report reads its returns
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,7 +118,7 @@ def evaluate_run(
         "trials": rows,
         "per_psi": per_psi,
     }
-    write_json(run_dir / "evaluation.json", record)
+    write_json(run_dir / EVALUATION_FILE, record)
     return record
 
 

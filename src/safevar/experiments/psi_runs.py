@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import os
 from collections.abc import Callable, Hashable
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 
 from safevar.config import config_from_args, config_to_dict
 from safevar.experiments.algorithms import Point
+from safevar.experiments.evaluate_run import EVALUATION_FILE
 from safevar.io import write_json
 
 SWEEP_FILE = "sweep.json"
@@ -110,9 +112,7 @@ def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]
     """``points`` with each trial's evaluation episodes (``test_returns [trials, episodes]`` in its job's arrays)
     from ``out/evaluation.json`` (``safevar evaluate``), where that file has every trial of a point with the same
     number of episodes; the other points, and every point when there is no such file, are returned as they are."""
-    import json
-
-    path = out / "evaluation.json"
+    path = out / EVALUATION_FILE
     if not path.is_file():
         return points
     try:
