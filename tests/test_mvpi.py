@@ -169,6 +169,11 @@ def test_cli_trains_mvpi_and_safe_ppo_on_frozen_point_mass_and_evaluates(tmp_pat
     capsys.readouterr()
     assert main(["evaluate", str(out), "--episodes", "4"]) == 0
     assert "psi-0/trial-1" in capsys.readouterr().out
+    from safevar.experiments.report import _run_section
+
+    # the report keeps the run's own test rollouts, not evaluate's 4 episodes
+    ((_, data),) = _run_section(out).points
+    assert data.rollouts.shape == (2, 100)
 
     safe = tmp_path / "safe"
     assert main(["train", "safe-ppo", "--psi", "0", "0.5", "--out", str(safe), *CLI_FLAGS]) == 0

@@ -111,7 +111,8 @@ def collect_run(
 def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]) -> list[Point]:
     """``points`` with each trial's evaluation episodes (``test_returns [trials, episodes]`` in its job's arrays)
     from ``out/evaluation.json`` (``safevar evaluate``), where that file has every trial of a point with the same
-    number of episodes; the other points, and every point when there is no such file, are returned as they are."""
+    number of episodes and the run has no test rollouts of its own (FrozenPointMass's ``test_episodes`` stay); the
+    other points, and every point when there is no such file, are returned as they are."""
     path = out / EVALUATION_FILE
     if not path.is_file():
         return points
@@ -127,7 +128,8 @@ def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]
             [str((Path(job.workdir) / f"trial-{k}").relative_to(out)) for k in job.trials] for job in mine
         ]
         episodes = {found[f].size if f in found else 0 for trials in folders for f in trials}
-        if len(mine) != len(point.arrays) or len(episodes) != 1 or 0 in episodes:
+        own = any("test_returns" in a for a in point.arrays)
+        if own or len(mine) != len(point.arrays) or len(episodes) != 1 or 0 in episodes:
             result.append(point)
             continue
         arrays = [{**a, "test_returns": np.stack([found[f] for f in trials])}
