@@ -39,7 +39,7 @@ import numpy as np
 from safevar.config import add_config_arguments, config_from_dict, config_to_dict
 from safevar.experiments import deep_oc_four_rooms, psi_runs
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
-from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, read_table
+from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, read_table, trial_folder
 from safevar.experiments.safe_ppo_run import report_data as _score_report
 from safevar.experiments.safe_ppo_run import score_axes, std_axes
 from safevar.io import read_json, save_figure
@@ -98,7 +98,7 @@ def psi_folder(psi: Psi | list[float]) -> str:
 
 
 def trial_dir(out: Path, psi: Psi, trial: int) -> Path:
-    return out / psi_folder(psi) / f"trial-{trial}"
+    return out / psi_folder(psi) / trial_folder(trial)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -166,7 +166,7 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
     from safevar.deep.safe_oc import CHECKPOINT_NAME, load_checkpoint, train_batch
 
     configs = [dataclasses.replace(config, seed=config.seed + k) for k in job.trials]
-    paths = [workdir / f"trial-{k}" for k in job.trials]
+    paths = [workdir / trial_folder(k) for k in job.trials]
     saved = [load_checkpoint(p / CHECKPOINT_NAME) if (p / CHECKPOINT_NAME).is_file() else None for p in paths]
     resumed: dict[str, int] = {}
     if all(c is not None for c in saved):

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from safevar.experiments.psi_runs import trial_folder
 from safevar.io import read_json, save_figure, write_json
 
 SCALES = ("full", "quick")
@@ -133,7 +134,7 @@ def _trial_dirs(out: Path, experiment: Any, finished_only: bool = False) -> list
         if finished_only and not (out / job["state"] / DONE).is_file():
             continue
         for k in job["trials"]:
-            rows.append((float(job["config"]["psi"]), int(k), out / job["workdir"] / f"trial-{k}"))
+            rows.append((float(job["config"]["psi"]), int(k), out / job["workdir"] / trial_folder(k)))
     return sorted(rows)
 
 
@@ -152,7 +153,7 @@ def export(
         evaluation = folder / EVALUATION_FILE
         if not evaluation.is_file() or read_json(evaluation).get("episodes") != episodes:
             write_json(evaluation, evaluate_trial(folder, episodes))
-        target = root / f"psi-{psi:g}" / f"trial-{k}"
+        target = root / f"psi-{psi:g}" / trial_folder(k)
         target.mkdir(parents=True, exist_ok=True)
         for name in SMALL_FILES:
             if (folder / name).is_file():

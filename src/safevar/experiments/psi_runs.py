@@ -108,6 +108,11 @@ def collect_run(
     return with_evaluation(out, sweep.collect(experiment, jobs), jobs)
 
 
+def trial_folder(trial: int) -> str:
+    """The folder of trial ``trial`` inside its psi folder, ``trial-<k>``: the one place the name is written."""
+    return f"trial-{trial}"
+
+
 def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]) -> list[Point]:
     """``points`` with each trial's evaluation episodes (``test_returns [trials, episodes]`` in its job's arrays)
     from ``out/evaluation.json`` (``safevar evaluate``), where that file has every trial of a point with the same
@@ -125,7 +130,7 @@ def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]
     for point in points:
         mine = sorted((job for job, _ in jobs if job.point == point.index), key=lambda job: job.trials)
         folders = [
-            [str((Path(job.workdir) / f"trial-{k}").relative_to(out)) for k in job.trials] for job in mine
+            [str((Path(job.workdir) / trial_folder(k)).relative_to(out)) for k in job.trials] for job in mine
         ]
         episodes = {found[f].size if f in found else 0 for trials in folders for f in trials}
         own = any("test_returns" in a for a in point.arrays)

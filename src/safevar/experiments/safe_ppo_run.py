@@ -29,7 +29,7 @@ import numpy as np
 from safevar.config import add_config_arguments, config_from_dict, config_to_dict
 from safevar.experiments import point_mass_visits, psi_runs
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
-from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, merge_point
+from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, merge_point, trial_folder
 from safevar.io import read_json, save_figure
 
 SUMMARY_FILE = "summary.json"
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def trial_dir(out: Path, psi: float, trial: int) -> Path:
-    return out / f"psi-{psi:g}" / f"trial-{trial}"
+    return out / f"psi-{psi:g}" / trial_folder(trial)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,7 +126,7 @@ def run_job(job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[di
     from safevar.deep.safe_ppo import CHECKPOINT_NAME, evaluate, load_checkpoint, train_batch
 
     configs = [dataclasses.replace(config, seed=config.seed + k) for k in job.trials]
-    paths = [workdir / f"trial-{k}" for k in job.trials]
+    paths = [workdir / trial_folder(k) for k in job.trials]
     saved = [load_checkpoint(p / CHECKPOINT_NAME) if (p / CHECKPOINT_NAME).is_file() else None for p in paths]
     resumed: dict[str, int] = {}
     if all(c is not None for c in saved):
