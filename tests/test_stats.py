@@ -59,6 +59,27 @@ def test_std_ratio_point_and_interval():
     assert est.low < est.value < est.high < 1
 
 
+def test_std_ratio_with_three_trials_has_an_unbounded_upper_end():
+    # 1 in 9 resamples of 3 trials repeats one trial (std 0), far more than the 2.5% above the upper percentile,
+    # so the ratio's upper end is infinite. 0.1 is a value whose three copies have a mean a bit above 0.1 (their
+    # std ~1e-17): before spreads below rounding counted as 0 the end read ~1e15 for such a trial.
+    assert np.mean([0.1, 0.1, 0.1]) != 0.1
+    est = stats.std_ratio([0.1, 0.4, 0.8], [1.0, 2.0, 4.0], reps=2000)
+    assert est.value == pytest.approx(np.std([1.0, 2.0, 4.0], ddof=1) / np.std([0.1, 0.4, 0.8], ddof=1))
+    assert est.high == np.inf and 0 <= est.low < est.value
+    assert est.text(2).endswith(", inf]")
+    # with many trials no resample lacks spread and the interval is the plain bootstrap one, finite
+    assert np.isfinite(stats.std_ratio(A, B, reps=500).high)
+    # the interpolated percentiles are numpy's where every sample is finite, and infinite where they reach inf
+    finite = RNG.normal(size=101)
+    assert np.array_equal(stats._percentiles(finite, [2.5, 50, 97.5]), np.percentile(finite, [2.5, 50, 97.5]))
+    assert list(stats._percentiles(np.array([1.0, 2.0, 3.0, np.inf]), [50, 60, 90])) == [
+        2.5,
+        pytest.approx(2.8),
+        np.inf,
+    ]
+
+
 def test_rliable_interval_estimates():
     est = stats.interval_estimates({"a": A, "b": B}, reps=300)
     assert est["a"]["mean"].value == pytest.approx(A.mean())

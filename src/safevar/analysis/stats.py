@@ -76,18 +76,36 @@ def _resample(x: NDArray[np.float64], reps: int, rng: np.random.Generator) -> ND
 def _interval(samples: NDArray[np.float64], confidence: float, point: float) -> tuple[float, float]:
     """The bias-corrected percentile interval: the percentiles ``Phi(2 z0 -+ z)`` of the bootstrap samples, with
     ``z0 = Phi^-1(fraction of samples below the point estimate)`` and ``z = Phi^-1(1 - (1 - confidence) / 2)``;
-    ``z0 = 0`` gives the plain percentile interval. Non-finite samples are dropped; with none left, or a non-finite
-    point, the interval is NaN."""
+    ``z0 = 0`` gives the plain percentile interval. NaN samples are dropped; with none left, or a non-finite point,
+    the interval is NaN. Infinite samples (a ratio over a resample with no spread) stay, at their end of the
+    order: a percentile that falls among them is infinite, an unbounded end."""
     normal = statistics.NormalDist()
-    samples = samples[np.isfinite(samples)]
+    samples = samples[~np.isnan(samples)]
     n = samples.size
     if n == 0 or not math.isfinite(point):  # e.g. trials too short to have finished an episode: no interval
         return float("nan"), float("nan")
     below = (np.count_nonzero(samples < point) + 0.5 * np.count_nonzero(samples == point)) / n
     z0 = normal.inv_cdf(min(max(below, 1 / (n + 1)), n / (n + 1)))
     z = normal.inv_cdf(1 - (1 - confidence) / 2)
-    low, high = np.percentile(samples, [100 * normal.cdf(2 * z0 - z), 100 * normal.cdf(2 * z0 + z)])
+    low, high = _percentiles(samples, [100 * normal.cdf(2 * z0 - z), 100 * normal.cdf(2 * z0 + z)])
     return float(low), float(high)
+
+
+def _percentiles(samples: NDArray[np.float64], q: list[float]) -> NDArray[np.float64]:
+    """``np.percentile(samples, q)`` (linear interpolation), also where some samples are infinite: numpy's
+    interpolation between a finite sample and an infinite one can give NaN; here it gives the infinite one."""
+    if np.isfinite(samples).all():
+        return np.percentile(samples, q)
+    ordered = np.sort(samples)
+    position = np.asarray(q, float) / 100 * (ordered.size - 1)
+    below, above = ordered[np.floor(position).astype(int)], ordered[np.ceil(position).astype(int)]
+    with np.errstate(invalid="ignore"):
+        between = below + (position - np.floor(position)) * (above - below)
+    return np.where(
+        np.isinf(above) & (above > 0) & (position > np.floor(position)),
+        above,
+        np.where(np.isinf(below), below, between),
+    )
 
 
 def bootstrap(
@@ -136,9 +154,15 @@ def std_ratio(
     x, y = _trials(x), _trials(y)
     rng = np.random.default_rng(seed)
     point = spread(y) / spread(x)
-    # a resample of identical trials has std 0: its ratio is not finite, and _interval drops it
+    sy, sx = _resampled_spreads(y, reps, rng), _resampled_spreads(x, reps, rng)
+    # A resample that repeats one trial has no spread; rounding can leave its std a few bits above 0 (the mean of
+    # three equal numbers need not be that number), which would make the ratio ~1e15 instead of infinite. Spreads
+    # below the inputs' rounding count as 0: the ratio over one is infinite (kept, so that with few trials the
+    # upper end of the interval can be unbounded) and 0 / 0 is NaN (dropped).
+    tiny = 1e3 * np.finfo(float).eps * max(float(np.max(np.abs(x))), float(np.max(np.abs(y))))
+    sy, sx = np.where(sy > tiny, sy, 0.0), np.where(sx > tiny, sx, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        samples = _resampled_spreads(y, reps, rng) / _resampled_spreads(x, reps, rng)
+        samples = sy / sx
     return Estimate(float(point), *_interval(samples, confidence, float(point)))
 
 
