@@ -146,6 +146,11 @@ def std_interval(
     return Estimate(point, *_interval(samples, confidence, point))
 
 
+def _rounding(*groups: ArrayLike) -> float:
+    """A spread below this is rounding, not data: a thousand machine epsilons of the largest input magnitude."""
+    return 1e3 * float(np.finfo(float).eps) * max(float(np.max(np.abs(g))) for g in groups)
+
+
 def std_ratio(
     x: ArrayLike, y: ArrayLike, *, reps: int = REPS, confidence: float = CONFIDENCE, seed: int = 0
 ) -> Estimate:
@@ -159,7 +164,7 @@ def std_ratio(
     # three equal numbers need not be that number), which would make the ratio ~1e15 instead of infinite. Spreads
     # below the inputs' rounding count as 0: the ratio over one is infinite (kept, so that with few trials the
     # upper end of the interval can be unbounded) and 0 / 0 is NaN (dropped).
-    tiny = 1e3 * np.finfo(float).eps * max(float(np.max(np.abs(x))), float(np.max(np.abs(y))))
+    tiny = _rounding(x, y)
     sy, sx = np.where(sy > tiny, sy, 0.0), np.where(sx > tiny, sx, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         samples = sy / sx
@@ -194,8 +199,7 @@ def brown_forsythe(x: ArrayLike, y: ArrayLike) -> SpreadTest:
     nx, ny = zx.size, zy.size
     pooled = (((zx - zx.mean()) ** 2).sum() + ((zy - zy.mean()) ** 2).sum()) / (nx + ny - 2)
     # e.g. two trials per group: their deviations from the median are equal, up to the rounding of the inputs
-    scale = max(float(np.max(np.abs(x))), float(np.max(np.abs(y))))
-    if not pooled > (1e3 * np.finfo(float).eps * scale) ** 2:
+    if not pooled > _rounding(x, y) ** 2:
         return SpreadTest(float("nan"), float("nan"), float("nan"))
     t = (zx.mean() - zy.mean()) / math.sqrt(pooled * (1 / nx + 1 / ny))
     df = nx + ny - 2
