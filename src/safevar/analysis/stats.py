@@ -92,20 +92,11 @@ def _interval(samples: NDArray[np.float64], confidence: float, point: float) -> 
 
 
 def _percentiles(samples: NDArray[np.float64], q: list[float]) -> NDArray[np.float64]:
-    """``np.percentile(samples, q)`` (linear interpolation), also where some samples are infinite: numpy's
-    interpolation between a finite sample and an infinite one can give NaN; here it gives the infinite one."""
-    if np.isfinite(samples).all():
-        return np.percentile(samples, q)
-    ordered = np.sort(samples)
-    position = np.asarray(q, float) / 100 * (ordered.size - 1)
-    below, above = ordered[np.floor(position).astype(int)], ordered[np.ceil(position).astype(int)]
+    """``np.percentile(samples, q)`` (linear interpolation), and ``inf`` where a percentile's upper neighbour in the
+    order is ``inf`` (numpy's interpolation towards an infinite sample can give NaN there)."""
+    upper = np.sort(samples)[np.ceil(np.asarray(q, float) / 100 * (samples.size - 1)).astype(int)]
     with np.errstate(invalid="ignore"):
-        between = below + (position - np.floor(position)) * (above - below)
-    return np.where(
-        np.isinf(above) & (above > 0) & (position > np.floor(position)),
-        above,
-        np.where(np.isinf(below), below, between),
-    )
+        return np.where(np.isposinf(upper), np.inf, np.percentile(samples, q))
 
 
 def bootstrap(
