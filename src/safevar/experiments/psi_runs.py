@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import os
 from collections.abc import Callable, Hashable
 from pathlib import Path
@@ -21,7 +20,7 @@ import numpy as np
 from safevar.config import config_from_args, config_to_dict
 from safevar.experiments.algorithms import Point
 from safevar.experiments.evaluate_run import EVALUATION_FILE
-from safevar.io import write_json
+from safevar.io import read_json, write_json
 
 SWEEP_FILE = "sweep.json"
 
@@ -122,7 +121,7 @@ def with_evaluation(out: Path, points: list[Point], jobs: list[tuple[Any, Path]]
     if not path.is_file():
         return points
     try:
-        rows = json.loads(path.read_text(encoding="utf-8"))["trials"]
+        rows = read_json(path)["trials"]
         found = {row["trial"]: np.asarray(row["returns"], np.float64) for row in rows if "returns" in row}
     except (ValueError, KeyError, TypeError) as bad:
         raise ValueError(f"{path}: not an evaluation file of safevar evaluate ({bad})") from None
