@@ -18,7 +18,9 @@ from safevar.config import (
     config_from_dict,
     config_to_dict,
     flag_name,
+    psi_text,
 )
+from safevar.experiments.psi_runs import psi_folder
 from safevar.io import atomic_open, read_json, write_csv, write_json, write_npz
 from safevar.tabular.sampling import normal, trial_seeds, uniform
 
@@ -188,6 +190,21 @@ def test_unknown_keys_are_an_error():
 def test_validation_runs_from_a_dict_too():
     with pytest.raises(ValueError, match="trials must be positive"):
         config_from_dict(TinyConfig, {"trials": -1})
+
+
+@pytest.mark.parametrize(
+    ("psi", "text", "folder"),
+    [
+        (0.1, "0.1", "psi-0.1"),
+        (0, "0", "psi-0"),
+        (1e-05, "1e-05", "psi-1e-05"),
+        ((0.0, 0.0, 0.1, 0.1), "0,0,0.1,0.1", "psi-0_0_0.1_0.1"),
+        ([0.0, 0.5], "0,0.5", "psi-0_0.5"),  # one per option as JSON gives it back
+    ],
+)
+def test_psi_text_and_folder(psi, text, folder):
+    assert psi_text(psi) == text
+    assert psi_folder(psi) == folder
 
 
 # -- the splitmix64 streams ----------------------------------------------------------------------------------

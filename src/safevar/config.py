@@ -13,7 +13,7 @@ import dataclasses
 import json
 import types
 import typing
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 
@@ -126,6 +126,11 @@ def config_from_dict(config_cls: type, data: dict[str, Any]) -> Any:
         raise ValueError(f"unknown {config_cls.__name__} fields: {', '.join(unknown)}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
     return config_cls(**values)
+
+
+def psi_text(psi: float | Sequence[float]) -> str:
+    """A psi as the command line takes it: ``0.1`` -> ``"0.1"``; one per option, ``(0, 0.1)`` -> ``"0,0.1"``."""
+    return ",".join(f"{p:g}" for p in psi) if isinstance(psi, list | tuple) else f"{psi:g}"
 
 
 def check(condition: bool, message: str) -> None:

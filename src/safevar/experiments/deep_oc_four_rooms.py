@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from safevar.config import psi_text
 from safevar.envs.model import TabularModel
 
 TEST_EPISODES = 100
@@ -256,8 +257,6 @@ def format_rows(summary: dict[str, Any]) -> list[str]:
     rows = [r for r in summary["psi"] if "exact_start_return_mean" in r]
     if not rows:
         return []
-    from safevar.experiments.deep_safe_oc_run import psi_text
-
     lines = [f"{'psi':>14} {'exact G':>8} {'std':>6} {'frozen (exact)':>14} {'frozen (test)':>13}"]
     for r in rows:
         lines.append(

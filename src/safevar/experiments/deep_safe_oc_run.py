@@ -36,10 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from safevar.config import add_config_arguments, config_from_dict, config_to_dict
+from safevar.config import add_config_arguments, config_from_dict, config_to_dict, psi_text
 from safevar.experiments import deep_oc_four_rooms, psi_runs
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
-from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, read_table, trial_folder
+from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, psi_folder, read_table, trial_folder
 from safevar.experiments.safe_ppo_run import report_data as _score_report
 from safevar.experiments.safe_ppo_run import score_axes, std_axes
 from safevar.io import read_json, save_figure
@@ -85,16 +85,6 @@ def parse_psi(text: str) -> Psi:
             f"psi must be a number or comma-separated numbers, got {text!r}"
         ) from None
     return values[0] if len(values) == 1 and "," not in text else values
-
-
-def psi_text(psi: Psi | list[float]) -> str:
-    """``0.1`` -> ``"0.1"``; ``(0, 0.1)`` -> ``"0,0.1"``."""
-    return ",".join(f"{p:g}" for p in psi) if isinstance(psi, list | tuple) else f"{psi:g}"
-
-
-def psi_folder(psi: Psi | list[float]) -> str:
-    """``psi-0.1`` for a number, ``psi-0_0_0.1_0.1`` for one value per option."""
-    return "psi-" + psi_text(psi).replace(",", "_")
 
 
 def trial_dir(out: Path, psi: Psi, trial: int) -> Path:

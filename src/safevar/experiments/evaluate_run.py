@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from safevar.config import psi_text
 from safevar.io import write_json
 
 CVAR_ALPHA = 0.1
@@ -126,7 +127,7 @@ def format_table(record: dict[str, Any]) -> str:
     lines = [f"{'trial':<24} {'psi':>6} {'episodes':>8} {'mean':>10} {'std':>9} {'CVaR10%':>10}"]
     for row in record["trials"]:
         lines.append(
-            f"{row['trial']:<24} {_psi_text(row['psi']):>6} {row['episodes']:>8d} {row['mean']:>10.1f} "
+            f"{row['trial']:<24} {psi_text(row['psi']):>6} {row['episodes']:>8d} {row['mean']:>10.1f} "
             f"{row['std']:>9.1f} {row['cvar_10']:>10.1f}"
         )
     if len(record["trials"]) > 1:
@@ -134,14 +135,10 @@ def format_table(record: dict[str, Any]) -> str:
         lines.append(f"{'per psi':<24} {'psi':>6} {'trials':>8} {'mean':>10} {'std(tr)':>9} {'CVaR10%':>10}")
         for row in record["per_psi"]:
             lines.append(
-                f"{'':<24} {_psi_text(row['psi']):>6} {row['trials']:>8d} {row['mean']:>10.1f} "
+                f"{'':<24} {psi_text(row['psi']):>6} {row['trials']:>8d} {row['mean']:>10.1f} "
                 f"{row['std_across_trials']:>9.1f} {row['mean_cvar_10']:>10.1f}"
             )
     return "\n".join(lines)
-
-
-def _psi_text(psi: float | list[float]) -> str:
-    return ",".join(f"{p:g}" for p in psi) if isinstance(psi, list) else f"{psi:g}"
 
 
 def run(args: argparse.Namespace) -> int:

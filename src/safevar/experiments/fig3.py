@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from safevar.experiments.psi_runs import trial_folder
+from safevar.experiments.psi_runs import psi_folder, trial_folder
 from safevar.io import read_json, save_figure, write_json
 
 SCALES = ("full", "quick")
@@ -153,7 +153,7 @@ def export(
         evaluation = folder / EVALUATION_FILE
         if not evaluation.is_file() or read_json(evaluation).get("episodes") != episodes:
             write_json(evaluation, evaluate_trial(folder, episodes))
-        target = root / f"psi-{psi:g}" / trial_folder(k)
+        target = root / psi_folder(psi) / trial_folder(k)
         target.mkdir(parents=True, exist_ok=True)
         for name in SMALL_FILES:
             if (folder / name).is_file():

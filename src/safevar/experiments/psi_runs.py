@@ -11,13 +11,13 @@ import argparse
 import csv
 import dataclasses
 import os
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.config import config_from_args, config_to_dict
+from safevar.config import config_from_args, config_to_dict, psi_text
 from safevar.experiments.algorithms import Point
 from safevar.experiments.evaluate_run import EVALUATION_FILE
 from safevar.io import read_json, write_json
@@ -105,6 +105,11 @@ def collect_run(
             f"see safevar status {out}"
         )
     return with_evaluation(out, sweep.collect(experiment, jobs), jobs)
+
+
+def psi_folder(psi: float | Sequence[float]) -> str:
+    """The folder of one psi inside a run: ``psi-0.1`` for a number, ``psi-0_0_0.1_0.1`` for one value per option."""
+    return "psi-" + psi_text(psi).replace(",", "_")
 
 
 def trial_folder(trial: int) -> str:

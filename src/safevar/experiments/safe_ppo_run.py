@@ -29,7 +29,7 @@ import numpy as np
 from safevar.config import add_config_arguments, config_from_dict, config_to_dict
 from safevar.experiments import point_mass_visits, psi_runs
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData
-from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, merge_point, trial_folder
+from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, merge_point, psi_folder, trial_folder
 from safevar.io import read_json, save_figure
 
 SUMMARY_FILE = "summary.json"
@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def trial_dir(out: Path, psi: float, trial: int) -> Path:
-    return out / f"psi-{psi:g}" / trial_folder(trial)
+    return out / psi_folder(psi) / trial_folder(trial)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,7 +95,7 @@ def experiment_of(base: Any, psis: list[float], trials: int) -> Any:
 
 
 def _workdir_of(out: Path) -> Any:
-    return lambda experiment, index, values: str(out / f"psi-{values['psi']:g}")
+    return lambda experiment, index, values: str(out / psi_folder(values["psi"]))
 
 
 def read_run(out: Path) -> tuple[str, list[Point]] | None:

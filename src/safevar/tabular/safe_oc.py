@@ -122,7 +122,7 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import NDArray
 
-from safevar.config import arg, check
+from safevar.config import arg, check, psi_text
 from safevar.envs.model import TabularModel, make_model
 from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
 from safevar.tabular.sampling import (
@@ -447,7 +447,7 @@ def train(
     psi = config.psi_per_option
     started = time.perf_counter()
     bar = tqdm(
-        total=config.episodes, desc=f"safe-oc psi={_psi_text(config.psi)}", unit="ep", disable=not progress
+        total=config.episodes, desc=f"safe-oc psi={psi_text(config.psi)}", unit="ep", disable=not progress
     )
     for first in range(0, config.episodes, chunk_episodes):
         count = min(chunk_episodes, config.episodes - first)
@@ -463,10 +463,6 @@ def train(
             on_chunk(first + count, _result(config, model, snapshot, curves, steps.copy(), seconds))
     bar.close()
     return _result(config, model, tables, outs, steps, time.perf_counter() - started)
-
-
-def _psi_text(psi: float | tuple[float, ...]) -> str:
-    return ",".join(f"{p:g}" for p in psi) if isinstance(psi, tuple) else f"{psi:g}"
 
 
 @njit(cache=True)
