@@ -468,7 +468,7 @@ def test_cli_train_evaluate_resume_and_report_layout(tmp_path, capsys):
         assert (out / figure).stat().st_size > 1000, figure
 
     capsys.readouterr()
-    assert main(["evaluate", str(out), "--episodes", "2"]) == 0
+    assert main(["evaluate", str(out), "--episodes", "2", "--quiet"]) == 0
     table = capsys.readouterr().out
     assert "psi-0_0.1/trial-1" in table and "0,0.1" in table
     record = json.loads((out / "evaluation.json").read_text())

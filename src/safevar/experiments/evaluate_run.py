@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--deterministic", action="store_true", help="act with the policy mean instead of sampling"
     )
     parser.add_argument("--json", action="store_true", help="print the JSON instead of the table")
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress bar (shown on a terminal, on stderr)"
+    )
 
 
 def find_checkpoints(run_dir: Path) -> list[Path]:
@@ -68,20 +71,33 @@ def _psi(value: Any) -> float | list[float]:
 
 
 def evaluate_run(
-    run_dir: Path, episodes: int = 100, seed: int = 10_000, deterministic: bool = False
+    run_dir: Path,
+    episodes: int = 100,
+    seed: int = 10_000,
+    deterministic: bool = False,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """Evaluate every checkpoint of a run; return (and write) the evaluation record."""
+    """Evaluate every checkpoint of a run; return (and write) the evaluation record. ``progress``: a bar over the
+    checkpoints on stderr when it is a terminal."""
+    from tqdm.auto import tqdm
+
     from safevar.analysis.risk import cvar, std_across_trials
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     rows = []
-    for path in find_checkpoints(run_dir):
+    paths = find_checkpoints(run_dir)
+    bar = tqdm(  # on a terminal only, as the sweep's
+        paths, desc=f"evaluate {run_dir.name}", unit="trial", disable=None if progress else True
+    )
+    for path in bar:
+        trial = str(path.parent.relative_to(run_dir)) if path.parent != run_dir else "."
+        bar.set_postfix_str(trial)
         agent, ckpt = load_any(path)
         returns = agent.evaluate(ckpt, episodes, seed=seed, deterministic=deterministic)
         rows.append(
             {
-                "trial": str(path.parent.relative_to(run_dir)) if path.parent != run_dir else ".",
+                "trial": trial,
                 "env_id": ckpt["config"]["env"],
                 "psi": _psi(ckpt["config"]["psi"]),
                 "seed": int(ckpt["config"]["seed"]),
@@ -142,7 +158,7 @@ def format_table(record: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    record = evaluate_run(args.run_dir, args.episodes, args.seed, args.deterministic)
+    record = evaluate_run(args.run_dir, args.episodes, args.seed, args.deterministic, progress=not args.quiet)
     if args.json:
         print(json.dumps(record, indent=2))
     else:
