@@ -226,8 +226,9 @@ def report_fields(point: Any) -> tuple[np.ndarray | None, dict[str, np.ndarray]]
 def draw(out: Path, env_id: str, points: list[Any]) -> None:
     """fig2_visitation.png, fig5_trajectories.png and terminations_<psi>.png of points with maps, drawn by the
     tabular Safe OC's :func:`~safevar.experiments.safe_oc_run.draw_option_maps` (labels and file names as its)."""
+    from safevar.experiments.rundir import psi_label, psi_slug
     from safevar.experiments.safe_ac_run import point_labels
-    from safevar.experiments.safe_oc_run import OptionMaps, draw_option_maps, psi_label, psi_slug
+    from safevar.experiments.safe_oc_run import OptionMaps, draw_option_maps
 
     env = four_rooms_env(env_id)
     if env is None:

@@ -18,6 +18,7 @@ import numpy as np
 
 from safevar import __version__, exact
 from safevar.analysis.metrics import across_trial_std, window_mean
+from safevar.config import psi_text
 from safevar.envs import ENV_ID
 from safevar.envs.four_rooms import MAPS
 from safevar.envs.model import TabularModel, make_model
@@ -127,12 +128,14 @@ def check_tabular(config: Any, env: str, env_kwargs: dict, options: dict) -> Non
     model_for(env or ENV_ID, env_kwargs)  # an unknown env or a bad map fails here
 
 
-def psi_label(psi: float) -> str:
-    return f"psi={psi:g}"
+def psi_label(psi: float | tuple[float, ...]) -> str:
+    """``psi=0.1``; one value per option: ``psi=0,0.1``."""
+    return "psi=" + psi_text(psi)
 
 
-def psi_slug(psi: float) -> str:
-    return f"psi{psi:g}".replace(".", "p")
+def psi_slug(psi: float | tuple[float, ...]) -> str:
+    """A file-name part: ``psi0p1``; one value per option: ``psi0_0p1``."""
+    return "psi" + psi_text(psi).replace(",", "_").replace(".", "p")
 
 
 def config_record(

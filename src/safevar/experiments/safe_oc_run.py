@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from safevar.analysis.metrics import last_window, window_mean
-from safevar.config import add_config_arguments, config_from_args, config_to_dict
+from safevar.config import add_config_arguments, config_from_args, config_to_dict, psi_text
 from safevar.envs.model import TabularModel
 from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.experiments.frontier_report import add_frontier
@@ -41,6 +41,8 @@ from safevar.experiments.rundir import (
     learning_summary,
     model_for,
     model_from_args,
+    psi_label,
+    psi_slug,
     read_tabular_points,
     remember_model,
     staged_run,
@@ -61,15 +63,6 @@ def parse_psi(text: str) -> float | tuple[float, ...]:
     except ValueError:
         raise ValueError(f"--psi {text!r}: expected a number or numbers joined by commas") from None
     return values[0] if len(values) == 1 else values
-
-
-def psi_label(psi: float | tuple[float, ...]) -> str:
-    return "psi=" + (",".join(f"{p:g}" for p in psi) if isinstance(psi, tuple) else f"{psi:g}")
-
-
-def psi_slug(psi: float | tuple[float, ...]) -> str:
-    text = "_".join(f"{p:g}" for p in psi) if isinstance(psi, tuple) else f"{psi:g}"
-    return "psi" + text.replace(".", "p")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -384,7 +377,7 @@ def print_summary(summary: dict, out: Path, file=None) -> None:
         file=file,
     )
     for r in summary["runs"]:
-        psi = ",".join(f"{p:g}" for p in r["psi"]) if isinstance(r["psi"], list) else f"{r['psi']:g}"
+        psi = psi_text(r["psi"])
         print(
             f"{psi:>12} {r['mean_return_last100']:>8.2f} {r['across_trial_std_last100']:>7.2f} "
             f"{r['mean_discounted_return_last100']:>8.2f} {r['across_trial_std_discounted_last100']:>7.2f} "
