@@ -45,6 +45,7 @@ def results_tree(root: Path, finals: dict[float, np.ndarray], episodes: int = 20
 
 
 def test_the_summary_holds_the_issues_statistics_and_the_figures_are_drawn(tmp_path):
+    pytest.importorskip("scipy")  # the Brown-Forsythe test: the stats extra
     rng = np.random.default_rng(0)
     finals = {0.0: 2000 + rng.normal(0, 1000, 20), 0.15: 2000 + rng.normal(0, 200, 20)}
     root = results_tree(tmp_path / "results" / "halfcheetah", finals)
@@ -73,6 +74,7 @@ def test_the_summary_holds_the_issues_statistics_and_the_figures_are_drawn(tmp_p
 
 
 def test_no_difference_in_spread_is_not_called_significant(tmp_path):
+    pytest.importorskip("scipy")  # the Brown-Forsythe test: the stats extra
     rng = np.random.default_rng(3)
     finals = {0.0: rng.normal(0, 100, 20), 0.1: rng.normal(0, 100, 20)}
     summary = fig3.analyse(results_tree(tmp_path / "r", finals), tmp_path / "out", reps=300)
@@ -81,6 +83,7 @@ def test_no_difference_in_spread_is_not_called_significant(tmp_path):
 
 
 def test_redraw_from_a_results_tree_through_the_command_line(tmp_path, capsys):
+    pytest.importorskip("scipy")  # the Brown-Forsythe test: the stats extra
     rng = np.random.default_rng(0)
     finals = {0.0: rng.normal(2000, 500, 5), 0.05: rng.normal(2000, 300, 5)}
     results_tree(tmp_path / "results" / "humanoid", finals)
@@ -101,6 +104,7 @@ def test_bad_fig3_arguments_are_one_line_errors(tmp_path, capsys):
 
 def test_finished_exports_only_the_batches_that_are_done(tmp_path, capsys, monkeypatch):
     """--finished evaluates and draws the finished jobs of a running reproduction and leaves the others alone."""
+    pytest.importorskip("scipy")  # the Brown-Forsythe test: the stats extra
     from safevar.experiments import sweep
 
     out = tmp_path / "fig3"

@@ -208,6 +208,7 @@ def test_a_map_of_ones_own_trains_through_a_module_prefixed_id(tmp_path, monkeyp
 def test_a_sweep_keeps_test_returns_of_any_env_when_asked_and_reports_their_risk(tmp_path, capsys):
     """test_episodes on a non-FrozenPointMass env: each trial's final policy's evaluate() returns, exactly, in the
     job's arrays and summary, no frozen share, and the report's risk table; a negative value is refused."""
+    pytest.importorskip("rliable")  # safevar report needs the stats extra
     from safevar.experiments import sweep
     from safevar.experiments.jobs import load_result
 

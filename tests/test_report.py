@@ -34,6 +34,7 @@ def same_points(a: report.Section, b: report.Section) -> None:
 
 
 def test_a_train_directory_reports_the_numbers_of_the_same_sweep(tmp_path, capsys):
+    pytest.importorskip("rliable")  # safevar report needs the stats extra
     (experiment,) = sweep.parse(TABULAR).experiments
     swept = tmp_path / "swept"  # the sweep's experiment, in this process, its job files kept
     sweep.run_here(experiment, swept, swept / "jobs", progress=False)
@@ -98,6 +99,8 @@ def test_a_safe_oc_run_gets_its_own_test_rollouts_back(tmp_path):
 
 @pytest.mark.slow
 def test_one_trial_reports_na_and_reproduce_all_and_safe_ppo_directories_are_read(tmp_path, capsys):
+    pytest.importorskip("torch")  # trains Safe PPO: the deep extra
+    pytest.importorskip("rliable")  # safevar report needs the stats extra
     parent = tmp_path / "reproduce"  # the layout of `safevar reproduce all`: DIR/fig1, DIR/oc
     ac = [
         "train",
@@ -169,6 +172,7 @@ def test_a_directory_that_holds_no_run_is_a_one_line_error(tmp_path, capsys):
 def test_the_risk_table_and_the_trade_off_figure_hold_the_rollouts_statistics(tmp_path, capsys):
     """Where final policies have test rollouts: a risk table whose figures are stats.risk_return's, and a
     trade-off figure; --mv-lambda adds J, a negative one is a one-line error."""
+    pytest.importorskip("rliable")  # safevar report needs the stats extra
     (experiment,) = sweep.parse(TABULAR).experiments
     out = tmp_path / "swept"
     sweep.run_here(experiment, out, out / "jobs", progress=False)
@@ -205,3 +209,23 @@ def test_label_offsets_move_overlapping_labels_apart():
     plt.close(fig)
     assert offsets[0] == 4.0 and offsets[2] == 4.0  # nothing to avoid
     assert offsets[1] <= 4.0 - 1.3 * 7  # moved down at least one line below the first
+
+
+def test_tradeoff_joins_points_along_psi_one_line_per_other_value():
+    """A two-factor grid (psi x lr_sigma) is joined along psi with lr_sigma fixed, in psi's order, not in grid
+    order (which zig-zags across lr_sigma and reads like a frontier)."""
+    from safevar.experiments.algorithms import Point
+    from safevar.experiments.report import tradeoff_lines
+
+    grid = [{"psi": psi, "lr_sigma": lr} for lr in (0.01, 0.02) for psi in (0.1, 0.0, 0.05)]
+    points = [Point(i, None, values, []) for i, values in enumerate(grid)]
+    lines = tradeoff_lines(points)
+    assert [fixed for fixed, _ in lines] == ["lr_sigma = 0.01", "lr_sigma = 0.02"]
+    for fixed, members in lines:
+        assert [p.values["psi"] for p in members] == [0.0, 0.05, 0.1]
+        assert {p.values["lr_sigma"] for p in members} == {float(fixed.split("= ")[1])}
+    # only psi varies: one line, in psi's order; only mv_lambda varies (MVPI): joined along it
+    single = tradeoff_lines([Point(i, None, {"psi": psi}, []) for i, psi in enumerate((0.2, 0.0, 0.1))])
+    assert len(single) == 1 and [p.values["psi"] for p in single[0][1]] == [0.0, 0.1, 0.2]
+    mvpi = tradeoff_lines([Point(i, None, {"mv_lambda": m}, []) for i, m in enumerate((1.0, 0.1))])
+    assert [p.values["mv_lambda"] for p in mvpi[0][1]] == [0.1, 1.0]

@@ -4,11 +4,12 @@ import math
 
 import numpy as np
 import pytest
-from scipy import stats as sps
 
 from safevar.analysis import stats
 from safevar.analysis.metrics import across_trial_std
 from safevar.analysis.risk import cvar
+
+sps = pytest.importorskip("scipy.stats")  # the stats extra (brown_forsythe uses scipy too)
 
 RNG = np.random.default_rng(3)
 A = RNG.normal(0.0, 2.0, size=40)
@@ -81,6 +82,7 @@ def test_std_ratio_with_three_trials_has_an_unbounded_upper_end():
 
 
 def test_rliable_interval_estimates():
+    pytest.importorskip("rliable")  # the stats extra
     est = stats.interval_estimates({"a": A, "b": B}, reps=300)
     assert est["a"]["mean"].value == pytest.approx(A.mean())
     assert est["b"]["iqm"].value == pytest.approx(sps.trim_mean(B, 0.25))
@@ -89,6 +91,7 @@ def test_rliable_interval_estimates():
 
 
 def test_probability_of_improvement_hand_worked():
+    pytest.importorskip("rliable")  # the stats extra
     assert stats.probability_of_improvement([0.0, 1.0], [2.0, 3.0], reps=200).value == 1.0
     assert stats.probability_of_improvement([2.0, 3.0], [0.0, 1.0], reps=200).value == 0.0
     # y = [1, 2] against x = [1, 0]: pairs (1>1 tie .5, 1>0 1, 2>1 1, 2>0 1) -> 3.5 / 4
@@ -169,3 +172,16 @@ def test_an_interval_of_undefined_values_is_nan_not_an_error():
         assert np.isnan(estimate.value) and np.isnan(estimate.low) and np.isnan(estimate.high)
     good = stats.std_interval(np.arange(5.0), reps=50)  # defined values keep a finite interval
     assert np.isfinite(good.low) and good.low <= good.value <= good.high
+
+
+def test_equal_scores_get_equal_intervals_whatever_stands_beside_them():
+    """One seed stream per group: identical runs (psi 0 at two lr_sigma values, say) no longer get slightly
+    different intervals because the other group consumed part of a shared stream first."""
+    pytest.importorskip("rliable")
+    rng = np.random.default_rng(3)
+    same = rng.normal(size=12)
+    other = rng.normal(size=12)
+    out = stats.interval_estimates({"a": same, "b": same.copy(), "c": other}, reps=200)
+    assert out["a"] == out["b"]
+    alone = stats.interval_estimates({"b": same.copy()}, reps=200)
+    assert alone["b"] == out["b"]

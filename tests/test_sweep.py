@@ -141,6 +141,9 @@ SMALL_MAP = 'env_kwargs = { layout = "wwwwww\\nwS wGw\\nw f fw\\nwwwwww" }'
 
 @pytest.mark.slow
 def test_local_pool_and_ray_give_the_same_summaries_bit_for_bit(tmp_path, capsys):
+    pytest.importorskip("torch")  # trains Safe PPO: the deep extra
+    pytest.importorskip("rliable")  # safevar report needs the stats extra
+    pytest.importorskip("ray")  # the ray extra
     tabular = TABULAR.replace('algorithm = "safe-ac"\n', f'algorithm = "safe-ac"\n{SMALL_MAP}\n')
     path = write(tmp_path, tabular + PPO.format(trials=2, steps=256, psis="[0.15]"))  # 4 + 2 jobs
     one = tmp_path / "one"
@@ -208,6 +211,9 @@ ITERATIONS = 16  # of the killed job: it is killed at its first checkpoint (iter
 
 
 def kill_a_worker_mid_job(tmp_path: Path, backend: str) -> None:
+    pytest.importorskip("torch")  # trains Safe PPO: the deep extra
+    if backend == "ray":
+        pytest.importorskip("ray")  # the ray extra
     path = write(tmp_path, "name = 'kill'\n" + PPO.format(trials=1, steps=128 * ITERATIONS, psis="[0.15]"))
     out = tmp_path / backend
     prefix = loopback_only() if backend == "ray" else None
@@ -242,6 +248,7 @@ def test_a_killed_ray_worker_is_retried_from_its_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_an_interrupted_sweep_resumes_without_redoing_finished_jobs(tmp_path, capsys):
+    pytest.importorskip("torch")  # trains Safe PPO: the deep extra
     # one trial per psi, so that each psi is a job of its own: four jobs
     path = write(
         tmp_path, "name = 'resume'\n" + PPO.format(trials=1, steps=128 * 8, psis="[0.0, 0.05, 0.1, 0.15]")

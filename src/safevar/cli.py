@@ -9,27 +9,27 @@ exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
 from safevar import __version__
 
-# (command path, module, one-line description)
+
+def _commands() -> list[tuple[tuple[str, ...], str, str]]:
+    """(command path, module, one-line description) of every command: ``train NAME`` for each registered
+    algorithm (:data:`safevar.experiments.algorithms.REGISTRY`), then the rest."""
+    from safevar.experiments.algorithms import REGISTRY
+
+    train = [(("train", name), entry.module, entry.summary) for name, entry in REGISTRY.items()]
+    return [COMMANDS[0], *train, *COMMANDS[1:]]
+
+
+# (command path, module, one-line description); the train commands come from the registry (_commands)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("env",), "safevar.experiments.env_info", "show an environment's map and the exact return of a policy"),
-    (("train", "safe-ac"), "safevar.experiments.safe_ac_run", "tabular Safe Actor-Critic, one batch per psi"),
-    (
-        ("train", "safe-oc"),
-        "safevar.experiments.safe_oc_run",
-        "tabular Safe Option-Critic, one batch per psi",
-    ),
-    (("train", "safe-ppo"), "safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
-    (
-        ("train", "deep-safe-oc"),
-        "safevar.experiments.deep_safe_oc_run",
-        "deep Safe Option-Critic on a Gymnasium env (Box or Discrete actions)",
-    ),
     (
         ("evaluate",),
         "safevar.experiments.evaluate_run",
@@ -38,7 +38,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (
         ("reproduce",),
         "safevar.experiments.reproduce",
-        "reproduce the paper's figures (fig1, oc, fig3, or all)",
+        "reproduce the paper's figures: fig1, oc, fig3, or all (fig1 and oc)",
     ),
     (("sweep",), "safevar.experiments.sweep", "run a sweep file: a grid of configs, local pool or Ray"),
     (("status",), "safevar.experiments.status", "list each job of a sweep: done, running, failed or pending"),
@@ -61,7 +61,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _selected(argv: Sequence[str]) -> tuple[str, ...] | None:
     words = [w for w in argv if not w.startswith("-")]
-    for path, _, _ in COMMANDS:
+    for path, _, _ in _commands():
         if tuple(words[: len(path)]) == path:
             return path
     return None
@@ -77,7 +77,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     top.required = True
     groups: dict[str, argparse._SubParsersAction] = {}
     selected = _selected(argv)
-    for path, module, description in COMMANDS:
+    for path, module, description in _commands():
         if len(path) == 1:
             sub = top.add_parser(path[0], help=description, description=description)
         else:
@@ -99,30 +99,45 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModuleNotFoundError as exc:  # a command whose flags come from an optional extra's config
         return _missing(exc)
     args = parser.parse_args(argv)
+    if not sys.stderr.isatty():  # progress bars only on a terminal: never into a redirected log
+        args.quiet = True
     try:
         return int(importlib.import_module(args._module).run(args) or 0)
-    except ModuleNotFoundError as exc:
-        return _missing(exc)
+    except Exception as exc:
+        return _failed(exc)
     except KeyboardInterrupt:
         print("safevar: interrupted; results already written are kept", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as exc:
-        print(f"safevar: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
+
+
+def _failed(exc: Exception) -> int:
+    """The one place where a command's error becomes one line on stderr: exit status 1 when jobs of a sweep or
+    run failed (the others are kept), 2 for everything else. ``SAFEVAR_TRACEBACK=1`` raises it instead."""
+    if os.environ.get("SAFEVAR_TRACEBACK"):
+        raise exc
+    if isinstance(exc, ModuleNotFoundError):
+        return _missing(exc)
+    if isinstance(exc, RuntimeError):
         from safevar.experiments.sweep import JobsFailed
 
-        if not isinstance(exc, JobsFailed):
-            raise
-        print(f"safevar: {_one_line(exc)}", file=sys.stderr)
-        return 1
+        if isinstance(exc, JobsFailed):
+            print(f"safevar: {_one_line(exc)}", file=sys.stderr)
+            return 1
+    if isinstance(exc, ValueError | OSError):  # bad input, a bad file, a full disk, a path that cannot be
+        print(f"safevar: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    print(f"safevar: error: {type(exc).__name__}: {_one_line(exc)} (unexpected; SAFEVAR_TRACEBACK=1 shows where)",
+          file=sys.stderr)  # fmt: skip
+    return 2
 
 
 def _missing(exc: ModuleNotFoundError) -> int:
-    """One line saying which extra to install, for a module of an optional extra; anything else is a bug."""
+    """One line saying which extra to install, for a module of an optional extra; any other missing module (a
+    user's environment module, say) is named as it is."""
     top = (exc.name or "").split(".")[0]
     if top not in EXTRAS:
-        raise exc
+        print(f"safevar: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
     extra = EXTRAS[top]
     print(f"safevar: error: this command needs {top}, which is not installed: pip install 'safevar[{extra}]'",
           file=sys.stderr)  # fmt: skip
@@ -132,7 +147,11 @@ def _missing(exc: ModuleNotFoundError) -> int:
 def _one_line(exc: BaseException) -> str:
     text = str(exc) or type(exc).__name__
     if isinstance(exc, OSError) and exc.filename and exc.strerror:
-        text = f"{exc.strerror}: {exc.filename}"
+        text = f"{exc.strerror.lower() if exc.errno == errno.ENOSPC else exc.strerror}: {exc.filename}"
+        if exc.filename2:
+            text += f" -> {exc.filename2}"
+    elif isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        text = "no space left on device"
     return " ".join(text.split())
 
 

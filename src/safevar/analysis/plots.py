@@ -44,11 +44,14 @@ def learning_curves(
         mean, std = smooth(mean, smoothing), smooth(std, smoothing)
         x = np.arange(1, mean.shape[0] + 1)
         ax.plot(x, mean, color=colour(i), label=label, lw=1.3)
-        ax.fill_between(x, mean - std, mean + std, color=colour(i), alpha=0.18, lw=0)
+        ax.fill_between(x, mean - std, mean + std, color=colour(i), alpha=0.12, lw=0)
+        # each band's edges in its own colour: where two bands overlap their fills blend into one colour
+        ax.plot(x, mean - std, color=colour(i), lw=0.7, ls=(0, (4, 2)), alpha=0.9)
+        ax.plot(x, mean + std, color=colour(i), lw=0.7, ls=(0, (4, 2)), alpha=0.9)
     ax.set_title(title)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel + (f" (moving average of {smoothing})" if smoothing > 1 else ""))
-    ax.legend(title="mean ± 1 std across trials", fontsize="small")
+    ax.legend(title="mean (line) ± 1 std across trials (dashed)", fontsize="small")
     ax.grid(alpha=0.3)
     return ax
 

@@ -32,10 +32,11 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from safevar.config import check, config_from_dict, config_to_dict
+from safevar.config import check, config_from_dict, config_to_dict, psi_text
 from safevar.deep.checkpoint import CHECKPOINT_NAME, TrialFolder
 from safevar.deep.envs import get_snapshots, set_snapshots, trial_seeds
 from safevar.deep.normalise import RunningMeanStd, normalise_obs
+from safevar.finite import NonFiniteError, first_non_finite
 
 
 class Group(Protocol):
@@ -106,7 +107,7 @@ def run_pipelined(
     if progress is True:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=total_steps, initial=initial_steps, unit="step")
+        bar = tqdm(total=total_steps, initial=initial_steps, unit="step", disable=None)  # on a terminal only
     report = progress if callable(progress) else None
     pending: dict[int, tuple[int, list[Callable[[], None]]]] = {}
 
@@ -458,6 +459,14 @@ class TrialGroup:
         state = self.state
         config = state.configs[0]
         names = state.metric_names
+        for k in range(state.k):  # before anything of this iteration is recorded or saved
+            found = first_non_finite({name: t[None] for name, t in state.parameters(k).items()})
+            if found is not None:
+                raise NonFiniteError(
+                    f"{self.SCALARS} psi={psi_text(state.configs[k].psi)}: the network parameter {found[0]} became "
+                    f"non-finite (NaN or inf) at step {state.global_step} (iteration {state.iteration + 1}) of trial "
+                    f"{k}; no result was written (a smaller psi or learning rate keeps it finite)"
+                )
         state.iteration += 1
         self.done_this_call += 1
         now = time.perf_counter()

@@ -19,16 +19,21 @@ CHECKPOINT_NAME = "checkpoint.pt"
 
 
 def save_checkpoint(path: Path, ckpt: dict[str, Any]) -> None:
+    import io
+
     import torch
 
+    # torch's own file writer turns a full disk into "enforce fail at inline_container.cc"; a plain write of its
+    # bytes makes it OSError ENOSPC (one line), and atomic_open leaves no partial file
+    buffer = io.BytesIO()
+    torch.save(ckpt, buffer)
     with atomic_open(path, "wb") as handle:
-        torch.save(ckpt, handle)
+        handle.write(buffer.getbuffer())
 
 
-def load_checkpoint(
-    path: str | Path, format_tag: str, versions: Sequence[int], name: str = "Safe PPO"
-) -> dict[str, Any]:
-    """Load and validate a checkpoint; a corrupt or foreign file is a one-line ValueError."""
+def read_checkpoint(path: str | Path, name: str = "safevar") -> Any:
+    """The contents of a checkpoint file, unvalidated (plain tensors and containers only); a missing file is a
+    FileNotFoundError, a corrupt or unsafe one a one-line ValueError."""
     import torch
 
     path = Path(path)
@@ -37,11 +42,19 @@ def load_checkpoint(
     try:
         with warnings.catch_warnings():  # torch warns about foreign pickle protocols before refusing them
             warnings.simplefilter("ignore")
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # torch raises many types for a bad file, with long advice; all mean the same to a user
         raise ValueError(
             f"{path} is not a readable {name} checkpoint (corrupt, truncated, or not a file of plain tensors)"
         ) from None
+
+
+def load_checkpoint(
+    path: str | Path, format_tag: str, versions: Sequence[int], name: str = "Safe PPO"
+) -> dict[str, Any]:
+    """Load and validate a checkpoint; a corrupt or foreign file is a one-line ValueError."""
+    path = Path(path)
+    ckpt = read_checkpoint(path, name)
     if not isinstance(ckpt, dict) or ckpt.get("format") != format_tag:
         raise ValueError(f"{path} is not a {name} checkpoint (no '{format_tag}' format tag)")
     if ckpt.get("version") not in versions:

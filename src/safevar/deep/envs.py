@@ -28,6 +28,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from safevar.envs.making import make
+
 # The Atari pipeline of make_env for ALE ids: Mnih et al. 2015's frame skip, no-op starts, grey 84 x 84 frames and
 # frame stack, with Machado et al. 2018's sticky actions and no end of episode at a lost life (CleanRL's and SB3's
 # Atari wrappers end episodes there for training; here an episode is the game).
@@ -165,7 +167,7 @@ def make_env(
         return Snapshot(_make_atari(env_id, max_episode_steps, kwargs))
     if max_episode_steps:
         kwargs["max_episode_steps"] = max_episode_steps
-    return Snapshot(gym.make(env_id, **kwargs))
+    return Snapshot(make(env_id, **kwargs))
 
 
 def _make_atari(env_id: str, max_episode_steps: int, kwargs: dict[str, Any]) -> gym.Env:

@@ -114,7 +114,7 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict
-from safevar.deep import batch, torsos
+from safevar.deep import batch, ppo, torsos
 from safevar.deep import checkpoint as ckpt_io
 from safevar.deep import envs as deep_envs
 from safevar.deep.checkpoint import CHECKPOINT_NAME
@@ -124,7 +124,6 @@ from safevar.deep.networks import (
     BatchedAdam,
     BatchedLinear,
     ParameterBuffer,
-    clip_grad_norm_per_trial,
     orthogonal_init,
     pad_rows,
 )
@@ -164,42 +163,30 @@ log = logging.getLogger("safevar")
 
 # ----------------------------------------------------------------------------------------------------- config
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(ppo.PPOConfig):
+    """The deep Safe OC's config: the PPO fields (:class:`safevar.deep.ppo.PPOConfig`, their checks included), psi
+    per option, and the options' own fields."""
+
     env: str = arg(
         "HalfCheetah-v5",
         "Gymnasium environment id: a Box observation space (a vector, or an image [C, H, W]), a Box or Discrete "
         "action space; ALE/<Game>-v5 gets the Atari pipeline",
+    )
+    psi: float | tuple[float, ...] = arg(
+        0.0, "variance penalty psi >= 0: one number, or one value per option (psi_w weighs option w's sigma)"
+    )
+    norm_obs: bool | None = arg(
+        None,
+        "normalise observations with running statistics (saved in the checkpoint); unset: on under the mlp "
+        "torso, off under the image torsos (true is refused with nature, which divides its input by 255)",
     )
     torso: str = arg(
         "auto",
         "network torso under the heads: mlp (two tanh layers), minatar (3x3 conv, 128), nature (Nature DQN CNN, "
         "input / 255), or auto: nature for ALE ids, minatar for other image observations, mlp otherwise",
     )
-    total_steps: int = arg(1_000_000, "environment steps to train for, summed over the parallel envs")
     options: int = arg(4, "number of options")
-    psi: float | tuple[float, ...] = arg(
-        0.0, "variance penalty psi >= 0: one number, or one value per option (psi_w weighs option w's sigma)"
-    )
-    seed: int = arg(
-        1, "seed of the network init, the action/termination/option draws, the minibatch order, the envs"
-    )
-    num_envs: int = arg(8, "parallel environments in the Gymnasium vector env")
-    num_steps: int = arg(256, "steps per env per rollout; the batch is num_envs * num_steps")
-    async_envs: bool = arg(False, "use gymnasium.vector.AsyncVectorEnv (one process per env) instead of Sync")
-    max_episode_steps: int = arg(0, "time limit per episode (a truncation); 0 keeps the environment's own")
-    learning_rate: float = arg(3e-4, "Adam learning rate of the intra-option policies, mu and Q")
     termination_learning_rate: float = arg(1e-4, "Adam learning rate of the terminations; 0 freezes them")
-    sigma_learning_rate: float = arg(3e-4, "Adam learning rate of the variance critic")
-    anneal_lr: bool = arg(True, "anneal every learning rate linearly to 0 over the run")
-    gamma: float = arg(0.99, "discount factor")
-    gae_lambda: float = arg(0.95, "GAE lambda of both the Q and the variance GAE")
-    variance_lambda: float = arg(1.0, "the lambda inside gamma_bar = (gamma * variance_lambda)^2")
-    num_minibatches: int = arg(32, "minibatches per epoch")
-    update_epochs: int = arg(10, "epochs over each batch")
-    norm_adv: bool = arg(True, "normalise the penalised intra-option advantage (and mu's) per minibatch")
-    clip_coef: float = arg(0.2, "surrogate clipping coefficient")
-    clip_vloss: bool = arg(True, "clip the Q loss around the old values (as in CleanRL)")
-    ent_coef: float = arg(0.0, "entropy bonus of the running option's intra-option policy")
     option_ent_coef: float = arg(
         0.1, "entropy bonus of the policy over options mu (PPOC's 0.1; at 0.01 mu collapsed onto one option)"
     )
@@ -207,32 +194,13 @@ class Config:
         0.0, "deliberation cost >= 0: a margin in the termination gradient (eq. 6)"
     )
     initial_beta: float = arg(0.5, "termination probability at initialisation, in (0, 1)")
-    vf_coef: float = arg(0.5, "Q loss coefficient")
-    max_grad_norm: float = arg(
-        0.5, "gradient norm clipping, per parameter buffer (policies+Q, terminations, sigma)"
-    )
-    target_kl: float = arg(0.0, "stop the epochs early once the approximate KL exceeds it; 0 disables")
-    hidden_size: int = arg(64, "width of the torso's hidden layers")
     shared_torso: bool = arg(False, "one torso under every head; false: Q and sigma have torsos of their own")
-    variance_critic: bool = arg(True, "train the variance critic (required when psi > 0)")
     learn_options: bool = arg(
         True, "train the option heads; false holds the initial options fixed and trains only the critics"
     )
-    norm_obs: bool | None = arg(
-        None,
-        "normalise observations with running statistics (saved in the checkpoint); unset: on under the mlp "
-        "torso, off under the image torsos (true is refused with nature, which divides its input by 255)",
-    )
-    reward_scale: float = arg(1.0, "multiply every reward by this before any normalisation")
-    norm_reward: bool = arg(True, "scale rewards by the running std of the discounted return")
-    clip_obs: float = arg(10.0, "clip normalised observations to [-clip_obs, clip_obs]")
-    clip_reward: float = arg(10.0, "clip normalised rewards to [-clip_reward, clip_reward]")
-    torch_threads: int = arg(1, "torch.set_num_threads for this training process")
-    checkpoint_every: int = arg(10, "write the checkpoint every this many iterations (and at the end)")
-    tensorboard: bool = arg(True, "write TensorBoard event files in the run directory")
 
     def __post_init__(self) -> None:
-        check(bool(self.env), "env must not be empty")
+        super().__post_init__()
         check(
             self.torso == "auto" or self.torso in TORSOS,
             f"torso must be one of auto, {', '.join(TORSOS)}, got {self.torso!r}",
@@ -243,7 +211,6 @@ class Config:
             ),
             "norm_obs=true with the nature torso: it divides its uint8 input by 255, so leave norm_obs unset",
         )
-        check(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
         check(self.options >= 1, f"options must be >= 1, got {self.options}")
         psi = self.psi if isinstance(self.psi, tuple) else (self.psi,)
         check(
@@ -253,61 +220,22 @@ class Config:
         check(
             all(math.isfinite(p) and p >= 0 for p in psi), f"psi must be finite numbers >= 0, got {self.psi}"
         )
-        check(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
-        check(self.num_steps >= 1, f"num_steps must be >= 1, got {self.num_steps}")
-        check(self.max_episode_steps >= 0, f"max_episode_steps must be >= 0, got {self.max_episode_steps}")
-        check(self.learning_rate > 0, f"learning_rate must be > 0, got {self.learning_rate}")
         check(
             self.termination_learning_rate >= 0,
             f"termination_learning_rate must be >= 0, got {self.termination_learning_rate}",
         )
-        check(
-            self.sigma_learning_rate > 0, f"sigma_learning_rate must be > 0, got {self.sigma_learning_rate}"
-        )
-        for name in ("gamma", "gae_lambda", "variance_lambda"):
-            value = getattr(self, name)
-            check(0 <= value <= 1, f"{name} must be in [0, 1], got {value}")
-        check(self.num_minibatches >= 1, f"num_minibatches must be >= 1, got {self.num_minibatches}")
-        check(
-            self.batch_size % self.num_minibatches == 0,
-            f"num_envs * num_steps ({self.batch_size}) must be divisible by num_minibatches ({self.num_minibatches})",
-        )
-        check(self.update_epochs >= 1, f"update_epochs must be >= 1, got {self.update_epochs}")
-        check(self.clip_coef > 0, f"clip_coef must be > 0, got {self.clip_coef}")
-        for name in ("ent_coef", "option_ent_coef", "deliberation_cost", "target_kl"):
+        for name in ("option_ent_coef", "deliberation_cost"):
             check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
         check(0 < self.initial_beta < 1, f"initial_beta must be in (0, 1), got {self.initial_beta}")
-        check(self.vf_coef > 0, f"vf_coef must be > 0, got {self.vf_coef}")
-        check(self.max_grad_norm > 0, f"max_grad_norm must be > 0, got {self.max_grad_norm}")
-        check(self.hidden_size >= 1, f"hidden_size must be >= 1, got {self.hidden_size}")
         check(
             self.variance_critic or not any(psi), "psi > 0 needs the variance critic (variance_critic=true)"
         )
-        check(
-            self.reward_scale > 0 and math.isfinite(self.reward_scale),
-            f"reward_scale must be a finite number > 0, got {self.reward_scale}",
-        )
-        check(self.clip_obs > 0 and self.clip_reward > 0, "clip_obs and clip_reward must be > 0")
-        check(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
-        check(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
 
     @property
     def psi_per_option(self) -> np.ndarray:
         """``psi_w`` for every option, ``[W]``."""
         psi = np.asarray(self.psi if isinstance(self.psi, tuple) else (self.psi,), float)
         return np.broadcast_to(psi, (self.options,)).copy()
-
-    @property
-    def batch_size(self) -> int:
-        return self.num_envs * self.num_steps
-
-    @property
-    def minibatch_size(self) -> int:
-        return self.batch_size // self.num_minibatches
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.batch_size)
 
 
 def metric_names(options: int) -> tuple[str, ...]:
@@ -847,24 +775,15 @@ def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Ten
     ``total = policy - ent_coef entropy + vf_coef value + variance + termination + option_policy
     - option_ent_coef option_policy_entropy``.
     """
-    eps = config.clip_coef
     features = nets.agent.torso(mb.obs)
     heads = nets.agent.option_heads(features, nets.termination)
     # Intra-option policies (eq. 5): PPO's clipped surrogate on the penalised advantage.
     log_ratio = nets.agent.log_prob(heads, mb.options, mb.actions) - mb.logp_old
-    ratio = log_ratio.exp()
-    adv = mb.advantages
-    if config.norm_adv:
-        adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
-    policy = torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps)).mean(1)
+    policy = ppo.clipped_surrogate(log_ratio, mb.advantages, config)
     entropy = nets.agent.entropy(heads, mb.options)
     # Critics.
     q = nets.agent.q(mb.obs, features).gather(-1, mb.options[..., None]).squeeze(-1)
-    if config.clip_vloss:
-        clipped = mb.q_old + (q - mb.q_old).clamp(-eps, eps)
-        value = 0.5 * torch.max((q - mb.q_targets) ** 2, (clipped - mb.q_targets) ** 2).mean(1)
-    else:
-        value = 0.5 * ((q - mb.q_targets) ** 2).mean(1)
+    value = ppo.value_loss(q, mb.q_old, mb.q_targets, config)
     variance = torch.zeros_like(value)
     if nets.sigma is not None:
         sigma = nets.sigma(mb.obs, features).gather(-1, mb.options[..., None]).squeeze(-1)
@@ -896,8 +815,7 @@ def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Ten
         "option_policy_loss": option_policy,
         "entropy": entropy,
         "option_policy_entropy": option_entropy,
-        "approx_kl": ((ratio - 1) - log_ratio).mean(1),
-        "clip_fraction": ((ratio - 1.0).abs() > eps).float().mean(1),
+        **ppo.kl_and_clip(log_ratio, config),
     }
 
 
@@ -1010,48 +928,15 @@ def option_diagnostics(rollout: dict[str, Any], beta: np.ndarray, mu: np.ndarray
 
 
 def _update(config: Config, state: _Trials, lrs: list[float], data: Minibatch) -> dict[str, np.ndarray]:
-    """``update_epochs`` epochs over the batch, every trial on its own minibatches; one backward pass for all trials
-    and networks, each buffer's gradient clipped per trial on its own. With ``target_kl``, a trial whose KL exceeds
-    it stops updating (its parameters and Adam state freeze) until the next iteration."""
+    """The PPO epochs over the batch (:func:`safevar.deep.ppo.update`) with :func:`losses`; the option policy's
+    entropy is a loss term, not a reported statistic."""
     nets = state.nets
-    k_trials, size = data.advantages.shape
-    trials = torch.arange(k_trials)[:, None]
-    active = np.ones(k_trials, bool)
-    last: dict[str, torch.Tensor] = {}
-    clip_sum, minibatches = torch.zeros(k_trials), torch.zeros(k_trials)
-    for _ in range(config.update_epochs):
-        # a stopped trial draws no order, so its generator stays where it would be had it run alone
-        order = torch.from_numpy(np.stack([
-            rng.permutation(size) if on else np.arange(size)
-            for rng, on in zip(state.minibatch_rngs, active, strict=True)
-        ]))  # fmt: skip
-        for start in range(0, size, config.minibatch_size):
-            mb = order[:, start : start + config.minibatch_size]
-            out = losses(config, nets, Minibatch(*(x[trials, mb] for x in data)))
-            for buffer in nets.buffers:
-                buffer.zero_grad()
-            out["total"].sum().backward()
-            grads = [buffer.grad() for buffer in nets.buffers]
-            for grad in grads:
-                clip_grad_norm_per_trial(grad, config.max_grad_norm)
-            state.optimizer.step(grads, lrs, active)
-            with torch.no_grad():
-                now = torch.from_numpy(active)
-                last = {
-                    name: torch.where(now, value.detach(), last[name]) if name in last else value.detach()
-                    for name, value in out.items()
-                    if name not in ("total", "clip_fraction", "option_policy_entropy")
-                }
-                clip_sum += torch.where(now, out["clip_fraction"].detach(), 0.0)
-                minibatches += now.float()
-        if config.target_kl:
-            active &= ~(last["approx_kl"].numpy() > config.target_kl)
-            if not active.any():
-                break
-    stats = {name: value.numpy().astype(np.float64) for name, value in last.items()}
+    stats = ppo.update(
+        config, state.minibatch_rngs, state.optimizer, nets.buffers, lrs, data,
+        lambda mb: losses(config, nets, Minibatch(*mb)), untracked=("option_policy_entropy",),
+    )  # fmt: skip
     if nets.sigma is None:
-        stats["variance_loss"] = np.full(k_trials, np.nan)
-    stats["clip_fraction"] = (clip_sum / minibatches.clamp(min=1)).numpy().astype(np.float64)
+        stats["variance_loss"] = np.full(data.advantages.shape[0], np.nan)
     return stats
 
 

@@ -99,7 +99,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -107,15 +107,16 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict
-from safevar.deep import batch
+from safevar.deep import batch, ppo
 from safevar.deep import checkpoint as ckpt_io
 from safevar.deep.checkpoint import CHECKPOINT_NAME
 from safevar.deep.envs import Snapshot, make_env
 from safevar.deep.envs import make_vector_env as _make_vector_env
 from safevar.deep.evaluation import episode_quotas, fresh_episode_returns
-from safevar.deep.networks import BatchedAdam, ParameterBuffer, clip_grad_norm_per_trial, mlp, pad_rows
+from safevar.deep.networks import BatchedAdam, ParameterBuffer, mlp, pad_rows
 from safevar.deep.normalise import RunningMeanStd, normalise_obs
 from safevar.deep.wrappers import with_action_noise
+from safevar.finite import NonFiniteError, first_non_finite
 from safevar.maths import explained_variance, gae, gamma_bar, mvpi_reward, td_error, variance_gae
 
 __all__ = [
@@ -151,48 +152,14 @@ SCORE_WINDOW = batch.SCORE_WINDOW  # the score is the mean return of the last 10
 
 # ----------------------------------------------------------------------------------------------------- config
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(ppo.PPOConfig):
+    """Safe PPO's config: the PPO fields (:class:`safevar.deep.ppo.PPOConfig`, their checks included) and the
+    risk term's."""
+
     env: str = arg("HalfCheetah-v5", "Gymnasium environment id; it must have a Box action space")
-    total_steps: int = arg(1_000_000, "environment steps to train for, summed over the parallel envs")
     psi: float = arg(
         0.0, "variance penalty: the policy advantage is A_V - psi * A_sigma (in the critics' reward units)"
     )
-    seed: int = arg(
-        1, "seed of the network init, the action noise, the minibatch order and the envs (env i: seed + i)"
-    )
-    num_envs: int = arg(8, "parallel environments in the Gymnasium vector env")
-    num_steps: int = arg(256, "steps per env per rollout; the batch is num_envs * num_steps")
-    async_envs: bool = arg(False, "use gymnasium.vector.AsyncVectorEnv (one process per env) instead of Sync")
-    max_episode_steps: int = arg(0, "time limit per episode (a truncation); 0 keeps the environment's own")
-    learning_rate: float = arg(3e-4, "Adam learning rate of the policy and the value critic")
-    sigma_learning_rate: float = arg(3e-4, "Adam learning rate of the variance critic")
-    anneal_lr: bool = arg(True, "anneal both learning rates linearly to 0 over the run")
-    gamma: float = arg(0.99, "discount factor")
-    gae_lambda: float = arg(0.95, "GAE lambda, used by both the value GAE and the variance GAE")
-    variance_lambda: float = arg(1.0, "the lambda inside gamma_bar = (gamma * variance_lambda)^2")
-    num_minibatches: int = arg(32, "minibatches per epoch")
-    update_epochs: int = arg(10, "epochs over each batch")
-    norm_adv: bool = arg(True, "normalise the (penalised) advantage per minibatch")
-    clip_coef: float = arg(0.2, "surrogate clipping coefficient")
-    clip_vloss: bool = arg(True, "clip the value loss around the old values (as in CleanRL)")
-    ent_coef: float = arg(0.0, "entropy bonus coefficient")
-    vf_coef: float = arg(0.5, "value loss coefficient")
-    max_grad_norm: float = arg(0.5, "gradient norm clipping, applied to policy+value and to sigma separately")
-    target_kl: float = arg(0.0, "stop the epochs early once the approximate KL exceeds it; 0 disables")
-    hidden_size: int = arg(64, "width of the two hidden tanh layers of every network")
-    variance_critic: bool = arg(
-        True, "train the variance critic (required when psi > 0; off gives plain PPO)"
-    )
-    norm_obs: bool = arg(True, "normalise observations with running statistics (saved in the checkpoint)")
-    reward_scale: float = arg(
-        1.0, "multiply every reward by this before any normalisation (the paper's convention: 0.01)"
-    )
-    norm_reward: bool = arg(True, "scale rewards by the running std of the discounted return")
-    clip_obs: float = arg(10.0, "clip normalised observations to [-clip_obs, clip_obs]")
-    clip_reward: float = arg(10.0, "clip normalised rewards to [-clip_reward, clip_reward]")
-    torch_threads: int = arg(1, "torch.set_num_threads for this training process")
-    checkpoint_every: int = arg(10, "write the checkpoint every this many iterations (and at the end)")
-    tensorboard: bool = arg(True, "write TensorBoard event files in the run directory")
     objective: str = arg(
         "variance-critic",
         "the risk term: 'variance-critic' (advantage A_V - psi * A_sigma) or 'mvpi' (MVPI/TRVO: PPO on the "
@@ -206,42 +173,11 @@ class Config:
     )
 
     def __post_init__(self) -> None:
-        check(bool(self.env), "env must not be empty")
-        check(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")
+        super().__post_init__()
         check(self.psi >= 0 and math.isfinite(self.psi), f"psi must be a finite number >= 0, got {self.psi}")
-        check(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
-        check(self.num_steps >= 1, f"num_steps must be >= 1, got {self.num_steps}")
-        check(self.max_episode_steps >= 0, f"max_episode_steps must be >= 0, got {self.max_episode_steps}")
-        check(self.learning_rate > 0, f"learning_rate must be > 0, got {self.learning_rate}")
-        check(
-            self.sigma_learning_rate > 0, f"sigma_learning_rate must be > 0, got {self.sigma_learning_rate}"
-        )
-        for name in ("gamma", "gae_lambda", "variance_lambda"):
-            value = getattr(self, name)
-            check(0 <= value <= 1, f"{name} must be in [0, 1], got {value}")
-        check(self.num_minibatches >= 1, f"num_minibatches must be >= 1, got {self.num_minibatches}")
-        check(
-            self.batch_size % self.num_minibatches == 0,
-            f"num_envs * num_steps ({self.batch_size}) must be divisible by num_minibatches "
-            f"({self.num_minibatches})",
-        )
-        check(self.update_epochs >= 1, f"update_epochs must be >= 1, got {self.update_epochs}")
-        check(self.clip_coef > 0, f"clip_coef must be > 0, got {self.clip_coef}")
-        check(self.ent_coef >= 0, f"ent_coef must be >= 0, got {self.ent_coef}")
-        check(self.vf_coef > 0, f"vf_coef must be > 0, got {self.vf_coef}")
-        check(self.max_grad_norm > 0, f"max_grad_norm must be > 0, got {self.max_grad_norm}")
-        check(self.target_kl >= 0, f"target_kl must be >= 0, got {self.target_kl}")
-        check(self.hidden_size >= 1, f"hidden_size must be >= 1, got {self.hidden_size}")
         check(
             self.variance_critic or self.psi == 0, "psi > 0 needs the variance critic (variance_critic=true)"
         )
-        check(
-            self.reward_scale > 0 and math.isfinite(self.reward_scale),
-            f"reward_scale must be a finite number > 0, got {self.reward_scale}",
-        )
-        check(self.clip_obs > 0 and self.clip_reward > 0, "clip_obs and clip_reward must be > 0")
-        check(self.torch_threads >= 1, f"torch_threads must be >= 1, got {self.torch_threads}")
-        check(self.checkpoint_every >= 1, f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         check(
             self.objective in OBJECTIVES,
             f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}",
@@ -262,18 +198,6 @@ class Config:
             self.action_noise >= 0 and math.isfinite(self.action_noise),
             f"action_noise must be a finite number >= 0, got {self.action_noise}",
         )
-
-    @property
-    def batch_size(self) -> int:
-        return self.num_envs * self.num_steps
-
-    @property
-    def minibatch_size(self) -> int:
-        return self.batch_size // self.num_minibatches
-
-    @property
-    def num_iterations(self) -> int:
-        return max(1, self.total_steps // self.batch_size)
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -419,7 +343,8 @@ def compute_advantages(
     discounts_bar = gamma_bar(gamma, variance_lambda) * (1.0 - terminated)
     adv_s = variance_gae(deltas, discounts_bar, sigmas, gae_lambda, ends=ends, next_sigmas=next_sigmas)
     psi = np.asarray(psi, float)
-    advantages = np.where(psi == 0, adv_v, adv_v - psi * adv_s)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is the caller's to name (_learn)
+        advantages = np.where(psi == 0, adv_v, adv_v - psi * adv_s)
     return {
         "advantages": advantages,
         "value_advantages": adv_v,
@@ -640,15 +565,29 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         psi=state.psi,
     )
 
+    targets_of = {
+        "the policy advantage A_V - psi * A_sigma": targets["advantages"],
+        "the value target": targets["value_targets"],
+        "the variance target": targets["sigma_targets"],
+    }
+    float32_max = float(np.finfo(np.float32).max)  # the networks learn in float32
+    found = first_non_finite(
+        {name: x.transpose(1, 0, 2) for name, x in targets_of.items()}, limit=float32_max
+    )
+    if found is not None:
+        name, k = found
+        raise NonFiniteError(
+            f"safe-ppo psi={state.configs[k].psi:g}: {name} overflowed (NaN, inf or beyond float32) at step "
+            f"{state.global_step} (iteration {state.iteration + 1}) of trial {k}; no result was written "
+            "(a smaller psi keeps it finite)"
+        )
+
     def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E] -> [K, T * E] float32
         return torch.from_numpy(np.ascontiguousarray(x.transpose(1, 0, 2), np.float32)).flatten(1)
 
     old_values = values.reshape(k_trials, steps + 1, n_envs)[:, :steps]
     old_sigmas = sigmas.reshape(k_trials, steps + 1, n_envs)[:, :steps]
-    stats = _update(
-        config,
-        state,
-        rollout["lrs"],
+    data = Minibatch(
         flat_obs,
         flat_act,
         logp_old,
@@ -657,6 +596,7 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         trial_major(targets["value_targets"]),
         trial_major(targets["sigma_targets"]),
     )
+    stats = _update(config, state, rollout["lrs"], data)
     value_targets = targets["value_targets"].transpose(1, 0, 2)
     sigma_targets = targets["sigma_targets"].transpose(1, 0, 2)
     stats["explained_variance_value"] = np.array(
@@ -677,94 +617,49 @@ def _sigma(state: _Trials, obs: torch.Tensor) -> np.ndarray:
     return state.sigma(obs).numpy().astype(np.float64)
 
 
-def _update(
-    config: Config,
-    state: _Trials,
-    lrs: list[float],
-    b_obs: torch.Tensor,
-    b_act: torch.Tensor,
-    logp_old: torch.Tensor,
-    b_val: torch.Tensor,
-    b_adv: torch.Tensor,
-    b_ret: torch.Tensor,
-    b_sret: torch.Tensor,
-) -> dict[str, np.ndarray]:
-    """PPO epochs over the batch, every trial on its own minibatches; the variance critic is fitted beside.
+class Minibatch(NamedTuple):
+    """One minibatch of every trial, ``[K, B, ...]``: what :func:`losses` reads."""
 
-    All ``[K, B, ...]``. The losses of all trials and both networks share one backward pass, but no parameter is
-    shared: trial k's gradient is that of its own loss, and each network's gradient is clipped per trial on its
-    own, so the policy and value critic get exactly the gradient of plain PPO. With ``target_kl``, a trial whose
-    KL exceeds it stops updating (its parameters and Adam state freeze) until the next iteration.
-    """
-    agent, sigma = state.agent, state.sigma
-    k_trials, batch = b_adv.shape
-    trials = torch.arange(k_trials)[:, None]
-    eps = config.clip_coef
-    active = np.ones(k_trials, bool)
-    zeros = torch.zeros(k_trials)
-    last = {"policy_loss": zeros, "value_loss": zeros, "variance_loss": zeros, "approx_kl": zeros}
-    clip_sum, minibatches = torch.zeros(k_trials), torch.zeros(k_trials)
-    for _ in range(config.update_epochs):
-        # a stopped trial draws no order, so its generator stays where it would be had it run alone
-        order = torch.from_numpy(
-            np.stack(
-                [
-                    rng.permutation(batch) if on else np.arange(batch)
-                    for rng, on in zip(state.minibatch_rngs, active, strict=True)
-                ]
-            )
-        )
-        for start in range(0, batch, config.minibatch_size):
-            mb = order[:, start : start + config.minibatch_size]
-            obs_mb = b_obs[trials, mb]
-            log_ratio = agent.log_prob(obs_mb, b_act[trials, mb]) - logp_old[trials, mb]
-            ratio = log_ratio.exp()
-            adv = b_adv[trials, mb]
-            if config.norm_adv:
-                adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
-            pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps)).mean(1)
-            new_value = agent.value(obs_mb)
-            ret, old = b_ret[trials, mb], b_val[trials, mb]
-            if config.clip_vloss:
-                clipped = old + (new_value - old).clamp(-eps, eps)
-                v_loss = 0.5 * torch.max((new_value - ret) ** 2, (clipped - ret) ** 2).mean(1)
-            else:
-                v_loss = 0.5 * ((new_value - ret) ** 2).mean(1)
-            loss = pg_loss + config.vf_coef * v_loss
-            if config.ent_coef:
-                loss = loss - config.ent_coef * agent.entropy()
-            s_loss = zeros
-            if sigma is not None:
-                s_loss = 0.5 * ((sigma(obs_mb) - b_sret[trials, mb]) ** 2).mean(1)
-                loss = loss + s_loss
-            for buffer in state.buffers:
-                buffer.zero_grad()
-            loss.sum().backward()
-            grads = [buffer.grad() for buffer in state.buffers]
-            for grad in grads:
-                clip_grad_norm_per_trial(grad, config.max_grad_norm)
-            state.optimizer.step(grads, lrs, active)
-            with torch.no_grad():
-                now = torch.from_numpy(active)
-                new = {
-                    "policy_loss": pg_loss,
-                    "value_loss": v_loss,
-                    "variance_loss": s_loss,
-                    "approx_kl": ((ratio - 1) - log_ratio).mean(1),
-                }
-                last = {name: torch.where(now, value.detach(), last[name]) for name, value in new.items()}
-                clip_sum += torch.where(now, ((ratio - 1.0).abs() > eps).float().mean(1), 0.0)
-                minibatches += now.float()
-        if config.target_kl:
-            active &= ~(last["approx_kl"].numpy() > config.target_kl)
-            if not active.any():
-                break
-    out = {name: value.numpy().astype(np.float64) for name, value in last.items()}
-    if sigma is None:
-        out["variance_loss"] = np.full(k_trials, np.nan)
-    out["entropy"] = agent.entropy().detach().numpy().astype(np.float64)
-    out["clip_fraction"] = (clip_sum / minibatches.clamp(min=1)).numpy().astype(np.float64)
-    return out
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logp_old: torch.Tensor
+    values_old: torch.Tensor  # V(s_t) of the rollout
+    advantages: torch.Tensor  # A_V - psi A_sigma (or MVPI's, on its reward)
+    value_targets: torch.Tensor
+    sigma_targets: torch.Tensor
+
+
+def losses(
+    config: Config, agent: Agent, sigma: VarianceCritic | None, mb: Minibatch
+) -> dict[str, torch.Tensor]:
+    """Every loss of one minibatch, per trial ``[K]``; ``total`` is what the update minimises:
+    ``policy + vf_coef value - ent_coef entropy + variance``, where ``policy`` is PPO's clipped surrogate on the
+    penalised advantage and ``variance`` fits the variance critic to its own targets (:func:`compute_advantages`)."""
+    log_ratio = agent.log_prob(mb.obs, mb.actions) - mb.logp_old
+    policy = ppo.clipped_surrogate(log_ratio, mb.advantages, config)
+    value = ppo.value_loss(agent.value(mb.obs), mb.values_old, mb.value_targets, config)
+    total = policy + config.vf_coef * value
+    if config.ent_coef:
+        total = total - config.ent_coef * agent.entropy()
+    variance = torch.zeros(mb.obs.shape[0])
+    if sigma is not None:
+        variance = 0.5 * ((sigma(mb.obs) - mb.sigma_targets) ** 2).mean(1)
+        total = total + variance
+    return {"total": total, "policy_loss": policy, "value_loss": value, "variance_loss": variance,
+            **ppo.kl_and_clip(log_ratio, config)}  # fmt: skip
+
+
+def _update(config: Config, state: _Trials, lrs: list[float], data: Minibatch) -> dict[str, np.ndarray]:
+    """The PPO epochs over the batch (:func:`safevar.deep.ppo.update`) with :func:`losses`, the variance critic
+    fitted beside the policy and value critic (its own buffer, clipped on its own)."""
+    stats = ppo.update(
+        config, state.minibatch_rngs, state.optimizer, state.buffers, lrs, data,
+        lambda mb: losses(config, state.agent, state.sigma, Minibatch(*mb)),
+    )  # fmt: skip
+    if state.sigma is None:
+        stats["variance_loss"] = np.full(data.obs.shape[0], np.nan)
+    stats["entropy"] = state.agent.entropy().detach().numpy().astype(np.float64)
+    return stats
 
 
 # ------------------------------------------------------------------------------------------------- evaluation

@@ -10,12 +10,13 @@ limit) and which travels to subprocess envs with the spec.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import math
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.registration import EnvSpec, WrapperSpec
+
+from safevar.envs.making import import_env_module
 
 
 class ActionNoise(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
@@ -49,14 +50,11 @@ def with_action_noise(env_id: str, std: float) -> str | EnvSpec:
     :class:`ActionNoise` (``std``) as one more wrapper. An unknown id is a ``ValueError``."""
     if std == 0:
         return env_id
-    module, _, name = env_id.rpartition(
-        ":"
-    )  # "module:Env-v0", as gymnasium.make accepts: import, then look up
+    name = env_id.rpartition(":")[2]  # "module:Env-v0", as gymnasium.make accepts: import, then look up
     try:
-        if module:
-            importlib.import_module(module)
+        import_env_module(env_id)
         spec = gym.spec(name)
-    except (gym.error.Error, ImportError) as exc:
+    except gym.error.Error as exc:
         raise ValueError(f"cannot make environment {env_id!r}: {exc}") from None
     noise = WrapperSpec("ActionNoise", f"{__name__}:ActionNoise", {"std": float(std)})
     return dataclasses.replace(spec, additional_wrappers=(*spec.additional_wrappers, noise))

@@ -210,8 +210,10 @@ def make_model(env: str | TabularModel, **env_kwargs) -> TabularModel:
         return env
     import gymnasium as gym
 
+    from safevar.envs.making import make
+
     try:
-        made = gym.make(env, **env_kwargs)
+        made = make(env, **env_kwargs)
     except gym.error.Error as exc:
         raise ValueError(f"unknown environment {env!r}: {exc}") from None
     try:

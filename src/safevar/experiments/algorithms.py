@@ -1,33 +1,77 @@
-"""How an algorithm describes itself to the sweep layer, and the registry of algorithms.
+"""How an algorithm describes itself to the commands, and the registry of algorithms that every command reads.
 
-Each algorithm's runner module (``safe_ac_run``, ``safe_oc_run``, ``safe_ppo_run``) defines one module-level
-``ALGORITHM = Algorithm(...)``: its config class, how one job runs, how a grid point's job arrays summarise and
-draw, and what a report reads from them. Everything else (the grid, job files, resume, retries, backends,
-progress, ``summary.json``) is :mod:`safevar.experiments.sweep`'s, the same for every algorithm. A new algorithm is
-one new runner module plus one line in :data:`REGISTRY`.
+Each algorithm's runner module (``safe_ac_run``, ``safe_oc_run``, ``safe_ppo_run``, ``deep_safe_oc_run``) defines
+one module-level ``ALGORITHM = Algorithm(...)``: its config class, how one job runs, how a grid point's job arrays
+summarise and draw, what a report reads from them, how a ``train`` run directory reads back and, for a deep agent,
+its checkpoint format and the module that evaluates it. The module is also its ``safevar train NAME`` command
+(``add_arguments``, ``run``). Everything else (the grid, job files, resume, retries, backends, progress,
+``summary.json``) is :mod:`safevar.experiments.sweep`'s, the same for every algorithm.
+
+Every command dispatches on what a file records, never on which reader does not raise: ``train NAME`` and
+``sweep`` on the name, ``report`` on the algorithm a run directory records (:func:`recorded_algorithm`),
+``evaluate`` on a checkpoint's format tag (:func:`by_checkpoint_format`). A new algorithm is one runner module
+plus one line in :data:`REGISTRY`.
 
 A *point* is one config of a grid (every field fixed, the trials included); a *job* is a batch of trials of one
-point. Tabular agents batch all the trials of a point in one compiled call, so a point is one job; Safe PPO splits
-a point into jobs of :attr:`Algorithm.trials_per_job` trials (up to 20, each job one batch).
+point. Tabular agents batch all the trials of a point in one compiled call, so a point is one job; the deep agents
+split a point into jobs of :attr:`Algorithm.trials_per_job` trials (up to 20, each job one batch; a sweep file's
+``trials_per_job`` asks for smaller ones).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-# name -> the runner module that defines ALGORITHM; imported only when a sweep names it (torch stays unloaded)
-REGISTRY: dict[str, str] = {
-    "safe-ac": "safevar.experiments.safe_ac_run",
-    "safe-oc": "safevar.experiments.safe_oc_run",
-    "deep-safe-oc": "safevar.experiments.deep_safe_oc_run",  # before safe-ppo: report asks it first (same layout)
-    "safe-ppo": "safevar.experiments.safe_ppo_run",
+
+class Entry(NamedTuple):
+    """One registered algorithm: its runner module (imported only when a command needs it, so that torch stays
+    unloaded for the tabular agents) and the one line ``safevar train --help`` shows."""
+
+    module: str
+    summary: str
+
+
+# name -> its entry; `safevar train NAME`, sweep files' `algorithm = NAME`, run directories' records
+BUILTIN: dict[str, Entry] = {
+    "safe-ac": Entry("safevar.experiments.safe_ac_run", "tabular Safe Actor-Critic, one batch per psi"),
+    "safe-oc": Entry("safevar.experiments.safe_oc_run", "tabular Safe Option-Critic, one batch per psi"),
+    "safe-ppo": Entry("safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
+    "deep-safe-oc": Entry(
+        "safevar.experiments.deep_safe_oc_run",
+        "deep Safe Option-Critic on a Gymnasium env (Box or Discrete actions)",
+    ),
 }
+# Agents of other packages: an entry point `NAME = "their.runner_module"` in the group "safevar.algorithms" (their
+# pyproject.toml's [project.entry-points."safevar.algorithms"]) registers NAME as a built-in line here would; a
+# plugin never replaces a built-in agent.
+PLUGIN_GROUP = "safevar.algorithms"
+
+
+def plugins() -> dict[str, Entry]:
+    """The agents registered through the ``safevar.algorithms`` entry points of the installed packages (and of
+    the distributions on ``sys.path``), by name; built-in names are skipped."""
+    from importlib.metadata import entry_points
+
+    found = {}
+    for point in entry_points(group=PLUGIN_GROUP):
+        if point.name not in BUILTIN and point.name not in found:
+            found[point.name] = Entry(point.value, f"{point.name} (an agent of {point.value})")
+    return found
+
+
+REGISTRY: dict[str, Entry] = {**BUILTIN, **plugins()}
+
+# The record files of a `train` (or `reproduce fig1|oc`) run directory, read in this order for its "algorithm".
+RUN_RECORDS = ("config.json", "sweep.json")
+# A sweep.json without "algorithm" was written by `train safe-ppo` before run directories recorded it.
+LEGACY_SWEEP_ALGORITHM = "safe-ppo"
 
 Arrays = dict[str, np.ndarray]
 
@@ -105,6 +149,8 @@ class Algorithm:
     - ``default_env``: the environment of an experiment that names none.
     - ``trials_per_job``: None batches all of a point's trials in one job; k splits them into jobs of k trials
       (``options["trials"]`` of them in all).
+    - ``checkpoint_format`` and ``agent``: for ``safevar evaluate``, the format tag of the agent's checkpoints and
+      the module with ``load_checkpoint(path)`` and ``evaluate(ckpt, episodes, seed=, deterministic=)``.
     """
 
     name: str
@@ -117,13 +163,54 @@ class Algorithm:
     trials_per_job: int | None = None
     default_env: str = ""  # the env of an experiment that names none (Safe PPO's env is a config field)
     read_run: Callable[[Path], tuple[str, list[Point]] | None] | None = None
+    checkpoint_format: str | None = None  # the "format" tag of the agent's checkpoints (deep agents)
+    agent: str | None = None  # the module that loads (load_checkpoint) and evaluates (evaluate) them
 
 
 def get(name: str) -> Algorithm:
     """The registered algorithm ``name``; ValueError names the known ones."""
     if name not in REGISTRY:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(sorted(REGISTRY))}")
-    return importlib.import_module(REGISTRY[name]).ALGORITHM
+    return importlib.import_module(REGISTRY[name].module).ALGORITHM
+
+
+def runner(name: str) -> Any:
+    """The runner module of the registered algorithm ``name`` (its ``train`` command, ``print_summary``, ...)."""
+    get(name)  # the one-line error for an unknown name
+    return importlib.import_module(REGISTRY[name].module)
+
+
+def recorded_algorithm(out: Path) -> str | None:
+    """The algorithm a ``train`` or ``reproduce`` run directory records (``config.json``'s or ``sweep.json``'s
+    ``"algorithm"``); None when ``out`` holds no such record. A record naming an algorithm this safevar does not
+    know is a one-line ValueError, not a guess."""
+    for name in RUN_RECORDS:
+        path = out / name
+        if not path.is_file():
+            continue
+        try:
+            record = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            raise ValueError(f"{path} is not a readable JSON file") from None
+        found = record.get("algorithm") if isinstance(record, dict) else None
+        if found is None and name == "sweep.json" and isinstance(record, dict) and "psi" in record:
+            found = LEGACY_SWEEP_ALGORITHM
+        if found is None:
+            continue
+        if found not in REGISTRY:
+            raise ValueError(f"{path} records algorithm {found!r}, unknown to this safevar (known: "
+                             f"{', '.join(sorted(REGISTRY))})")  # fmt: skip
+        return str(found)
+    return None
+
+
+def by_checkpoint_format(tag: Any) -> Algorithm | None:
+    """The registered algorithm whose checkpoints carry the format tag ``tag``; None if none does."""
+    for name in REGISTRY:
+        algorithm = get(name)
+        if algorithm.checkpoint_format is not None and algorithm.checkpoint_format == tag:
+            return algorithm
+    return None
 
 
 def pack(obj: Any, prefix: str) -> Arrays:
@@ -143,7 +230,3 @@ def unpack(cls: type, arrays: Arrays, prefix: str, **rest: Any) -> Any:
         if prefix + field.name in arrays:
             values[field.name] = arrays[prefix + field.name]
     return cls(**values, **rest)
-
-
-def workdir_path(job: JobSpec) -> Path:
-    return Path(job.workdir)

@@ -3,7 +3,8 @@
 Every backend runs :func:`safevar.experiments.jobs.execute` on ``(job, state_dir)`` pairs, so the files a job
 leaves, and its numbers, are the same on all of them. A worker that dies mid-job (SIGKILL, out of memory) is
 replaced and its job retried, up to ``retries`` times; the retry continues from the job's own checkpoint where the
-algorithm keeps one (Safe PPO), and starts the job again otherwise (the tabular batches, which are seeded).
+algorithm keeps one (Safe PPO), and starts the job again otherwise (the tabular batches, which are seeded). On a
+Ray cluster without a shared filesystem the files travel with the tasks (:mod:`safevar.experiments.cluster`).
 """
 
 from __future__ import annotations
@@ -12,10 +13,14 @@ import collections
 import contextlib
 import os
 import sys
-from collections.abc import Callable, Sequence
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
-from safevar.experiments.jobs import execute, record_failure
+from safevar.experiments import cluster
+from safevar.experiments.algorithms import JobSpec
+from safevar.experiments.jobs import execute, one_line, record_failure
 
 Task = tuple[dict[str, Any], str]  # (job dict, state dir)
 Report = Callable[[dict[str, Any], dict[str, Any]], None]  # (job dict, status) after each job
@@ -137,9 +142,16 @@ def run_local(tasks: Sequence[Task], report: Report, workers: int, retries: int 
 
 
 # ------------------------------------------------------------------------------------------------------- Ray
-def _ray_execute(job: dict[str, Any], state: str, threads: int) -> dict[str, Any]:
+CONNECT_TIMEOUT = 30.0  # seconds: an address that does not answer, a cluster without a free CPU
+
+
+def _ray_execute(
+    job: dict[str, Any], state: str, threads: int, context: cluster.Context | None, carried: cluster.Files
+) -> dict[str, Any]:
     _set_threads(threads)
-    return execute(job, state)
+    if context is None:  # a caller of run_ray without a sweep directory: the nodes see the paths
+        return execute(job, state)
+    return cluster.run_task(job, state, context, carried)
 
 
 def import_ray() -> Any:
@@ -150,41 +162,99 @@ def import_ray() -> Any:
     return ray
 
 
-def run_ray(
-    tasks: Sequence[Task], report: Report, workers: int | None, address: str | None = None, retries: int = 2
-) -> None:
-    """The jobs as Ray tasks, on the cluster at ``address`` or on a local Ray instance bound to 127.0.0.1.
+def _cpus(which: Callable[[], dict[str, float]]) -> float:
+    with contextlib.suppress(Exception):  # the GCS restarting: as good as none
+        return float(which().get("CPU", 0))
+    return 0.0
 
-    Ray only executes: each task writes its own files (atomically) and returns a small status, and Ray retries a
-    task whose worker died (``max_retries``); a job that raised is recorded as failed, not retried.
+
+@contextlib.contextmanager
+def ray_session(
+    address: str | None, workers: int | None, connect_timeout: float = CONNECT_TIMEOUT
+) -> Iterator[Any]:
+    """Ray, connected to the cluster at ``address`` (or a local instance bound to 127.0.0.1) for the block and
+    shut down after it; a session already open is used as it is.
+
+    An address where nothing answers within ``connect_timeout`` seconds, and a cluster where no CPU is free by
+    then, are one-line ValueErrors (Ray itself would retry for minutes, or wait for ever).
     """
     ray = import_ray()
-    own = not ray.is_initialized()
-    if own:
-        common = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
-        if address:
-            ray.init(address=address, **common)
-        else:
-            cpus = workers or os.cpu_count() or 1
-            ray.init(address="local", num_cpus=cpus, _node_ip_address="127.0.0.1", **common)
+    if ray.is_initialized():
+        yield ray
+        return
+    common = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR"}
+    if address:
+        cluster.check_address(address, connect_timeout)
+        ray.init(address=address, **common)
+    else:
+        cpus = workers or os.cpu_count() or 1
+        ray.init(address="local", num_cpus=cpus, _node_ip_address="127.0.0.1", **common)
     try:
-        limit = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        where = f"the Ray cluster at {address}" if address else "the local Ray instance"
+        deadline = time.monotonic() + connect_timeout
+        if _cpus(ray.available_resources) < 1:
+            print(f"safevar: {where} has no free CPU; waiting up to {connect_timeout:g} s", file=sys.stderr)
+        while _cpus(ray.available_resources) < 1:
+            if time.monotonic() > deadline:
+                total = _cpus(ray.cluster_resources)
+                raise ValueError(f"{where} has no free CPU after {connect_timeout:g} s ({total:g} CPUs in all): "
+                                 "start a node with CPUs (ray start --address ...), or wait for its other "
+                                 "work")  # fmt: skip
+            time.sleep(0.2)
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def run_ray(
+    tasks: Sequence[Task], report: Report, workers: int | None, address: str | None = None, retries: int = 2,
+    context: cluster.Context | None = None, connect_timeout: float = CONNECT_TIMEOUT,
+) -> None:  # fmt: skip
+    """The jobs as Ray tasks, on the cluster at ``address`` or on a local Ray instance bound to 127.0.0.1.
+
+    With a ``context`` (:func:`safevar.experiments.cluster.prepare`), a task on a node that cannot see the sweep
+    directory runs its job in a folder of its own and returns its files, which are written here
+    (:mod:`safevar.experiments.cluster`); otherwise each task writes its own files (atomically) and returns a
+    small status. Ray retries a task whose worker or node died (``max_retries``); a job that raised is recorded
+    as failed, not retried. A cluster left with no CPU for ``connect_timeout`` seconds fails the jobs not done.
+    """
+    with ray_session(address, workers, connect_timeout) as ray:
+        limit = workers or max(1, int(_cpus(ray.cluster_resources)))
         remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(_ray_execute)
+        out = Path(context["out"]) if context is not None else None
         queue = collections.deque(tasks)
         pending: dict[Any, Task] = {}
+        no_cpu_since: float | None = None
         while queue or pending:
             while queue and len(pending) < limit:
                 job, state = queue.popleft()
-                pending[remote.remote(job, state, 1)] = (job, state)
-            ready, _ = ray.wait(list(pending), num_returns=1)
+                carried = {} if out is None else cluster.carried_files(JobSpec.from_dict(job), Path(state))
+                pending[remote.remote(job, state, 1, context, carried)] = (job, state)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            if not ready:
+                if _cpus(ray.cluster_resources) >= 1:
+                    no_cpu_since = None
+                    continue
+                no_cpu_since = no_cpu_since or time.monotonic()
+                if time.monotonic() - no_cpu_since < connect_timeout:
+                    continue
+                reason = f"the Ray cluster had no CPU left for {connect_timeout:g} s (its nodes died?)"
+                for ref in pending:
+                    with contextlib.suppress(Exception):
+                        ray.cancel(ref, force=True)
+                for job, state in [*pending.values(), *queue]:
+                    report(job, record_failure(state, job["id"], reason))
+                return
             for ref in ready:
                 job, state = pending.pop(ref)
                 try:
                     status = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:  # safevar's own code raised on the node
+                    reason = f"the Ray task raised {type(exc.cause).__name__}: {one_line(exc.cause)}"
+                    status = record_failure(state, job["id"], reason)
                 except ray.exceptions.RayError as exc:
                     reason = f"Ray gave up after {retries} retries: {type(exc).__name__}"
                     status = record_failure(state, job["id"], reason)
+                if "files" in status and out is not None:
+                    cluster.receive(status, JobSpec.from_dict(job), Path(state), out)
                 report(job, status)
-    finally:
-        if own:
-            ray.shutdown()

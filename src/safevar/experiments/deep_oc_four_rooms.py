@@ -227,8 +227,8 @@ def draw(out: Path, env_id: str, points: list[Any]) -> None:
     """fig2_visitation.png, fig5_trajectories.png and terminations_<psi>.png of points with maps, drawn by the
     tabular Safe OC's :func:`~safevar.experiments.safe_oc_run.draw_option_maps` (labels and file names as its)."""
     from safevar.experiments.rundir import psi_label, psi_slug
-    from safevar.experiments.safe_ac_run import point_labels
     from safevar.experiments.safe_oc_run import OptionMaps, draw_option_maps
+    from safevar.experiments.tabular_family import point_labels
 
     env = four_rooms_env(env_id)
     if env is None:

@@ -1,6 +1,12 @@
 """``safevar evaluate RUN_DIR``: fresh rollouts of saved Safe PPO or deep Safe OC policies; mean, std and CVaR(10%)
 of the return.
 
+Per trial, over its evaluation episodes: ``mean``; ``std``, the sample std (``ddof=1``, the convention of
+``safevar report`` and :mod:`safevar.analysis.stats`; NaN for a single episode); ``cvar_10``, the mean of the
+worst 10% of the returns (:func:`safevar.analysis.risk.cvar`). Files written before this convention hold the
+population std (``ddof=0``) in ``std``; their ``returns`` are the same, and ``safevar report`` recomputes its
+own figures from those.
+
 ``RUN_DIR`` is one trial folder (it holds ``checkpoint.pt``) or a sweep folder (every ``checkpoint.pt`` below
 it). The observation statistics saved in each checkpoint are used frozen. Results go to
 ``RUN_DIR/evaluation.json`` (written atomically) and are printed as a table (``--json`` prints the JSON
@@ -10,6 +16,7 @@ instead).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 from pathlib import Path
 from typing import Any
@@ -54,16 +61,28 @@ def find_checkpoints(run_dir: Path) -> list[Path]:
 
 
 def load_any(path: Path) -> tuple[Any, dict[str, Any]]:
-    """``(agent module, checkpoint)`` of a Safe PPO or a deep Safe OC checkpoint (a foreign file: Safe PPO's error)."""
-    from safevar.deep import safe_oc, safe_ppo
+    """``(agent module, checkpoint)`` of a checkpoint of any registered deep agent, chosen by the checkpoint's
+    recorded format tag (:func:`safevar.experiments.algorithms.by_checkpoint_format`), then validated by that
+    agent's own loader."""
+    from safevar.deep.checkpoint import read_checkpoint
+    from safevar.experiments.algorithms import REGISTRY, by_checkpoint_format, get
 
-    try:
-        return safe_ppo, safe_ppo.load_checkpoint(path)
-    except ValueError as not_ppo:
-        try:
-            return safe_oc, safe_oc.load_checkpoint(path)
-        except ValueError:
-            raise not_ppo from None
+    contents = read_checkpoint(path)
+    tag = contents.get("format") if isinstance(contents, dict) else None
+    algorithm = by_checkpoint_format(tag)
+    if algorithm is None or algorithm.agent is None:
+        known = sorted(f for name in REGISTRY if (f := get(name).checkpoint_format) is not None)
+        raise ValueError(
+            f"{path} is not a safevar checkpoint (format tag {tag!r}; known: {', '.join(known)})"
+        )
+    agent = importlib.import_module(algorithm.agent)
+    return agent, agent.load_checkpoint(path)
+
+
+def within_std(returns: np.ndarray) -> float:
+    """The sample std (``ddof=1``) of one trial's evaluation returns; NaN for a single episode (no spread seen)."""
+    returns = np.asarray(returns, dtype=float)
+    return float(np.std(returns, ddof=1)) if returns.size > 1 else float("nan")
 
 
 def _psi(value: Any) -> float | list[float]:
@@ -105,7 +124,7 @@ def evaluate_run(
                 "finished": bool(ckpt["finished"]),
                 "episodes": int(returns.size),
                 "mean": float(np.mean(returns)),
-                "std": float(np.std(returns)),
+                "std": within_std(returns),
                 "cvar_10": cvar(returns, CVAR_ALPHA),
                 "returns": [float(r) for r in returns],
             }
@@ -129,7 +148,7 @@ def evaluate_run(
         "episodes": episodes,
         "seed": seed,
         "deterministic": deterministic,
-        "std": "std over the evaluation episodes (ddof=0); std_across_trials: sample std of the trial means",
+        "std": "sample std (ddof=1) over the evaluation episodes; std_across_trials: sample std of the trial means",
         "cvar_10": "mean of the worst 10% of the episodic returns (safevar.analysis.risk.cvar)",
         "returns": "each evaluation episode's raw return, in the order they ended (safevar report reads them)",
         "trials": rows,

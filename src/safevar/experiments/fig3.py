@@ -11,7 +11,7 @@ per environment:
 2. the small per-trial files (``metrics.csv``, ``episodes.csv``, ``evaluation.json``; no checkpoints) are copied to
    ``DIR/results/<env>/psi-<psi>/trial-<k>/``: this tree is what ``benchmarks/results/fig3/`` commits;
 3. :func:`analyse` reads that tree only, and writes ``DIR/<env>/summary.json``, ``fig3.png`` (the learning curves,
-   mean +- 1 std across trials per psi, with the inset bar chart of the across-trial std averaged over training),
+   mean +- 1 std across trials per psi, with the bar chart of the across-trial std averaged over training beside them, the paper's inset),
    ``score.png`` and ``score_std.png``. ``safevar reproduce fig3 --redraw RESULTS`` redraws from such a tree without
    training, and ``safevar reproduce fig3 --finished --out DIR`` does steps 1-3 for the batches that have finished
    while the others still train.
@@ -19,7 +19,9 @@ per environment:
 ``summary.json`` per psi: the final score (mean return of the last 100 training episodes) mean and across-trial
 std (sample std, ddof 1) with a bootstrap 95% interval, the within-policy std and CVaR(10%) of the evaluation
 returns (means over trials, bootstrap intervals), and for each psi > 0 the test of "the spread across trials is
-lower than at psi = 0": the one-sided Brown-Forsythe p-value and the bootstrap interval of the std ratio.
+lower than at psi = 0": the one-sided Brown-Forsythe p-value and the bootstrap interval of the std ratio, and
+beside them what they could have found (``detectable_std_ratio``, :func:`stats.detectable_ratios`): the std ratio
+each detects with 80% power at these numbers of trials, simulated from the two psi's pooled, centred scores.
 """
 
 from __future__ import annotations
@@ -47,7 +49,11 @@ RESULTS_DIR = "results"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``reproduce fig3`` (added to ``safevar reproduce``)."""
-    parser.add_argument("--scale", choices=SCALES, help="fig3: full (hours, the default) or quick (minutes)")
+    parser.add_argument(
+        "--scale",
+        choices=SCALES,
+        help="fig3: full (hours) or quick (minutes); needed to start one, not to --resume",
+    )
     parser.add_argument("--resume", action="store_true", help="fig3: continue an interrupted reproduction")
     parser.add_argument(
         "--workers", type=int, help="fig3: training processes at once (default: one per core)"
@@ -67,6 +73,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- reproduce
+def scale_of(out: Path) -> str | None:
+    """The scale of the fig3 reproduction in ``out`` (from its plan), or None when ``out`` holds none."""
+    from safevar.experiments import sweep
+
+    plan = out / sweep.PLAN_FILE
+    if not plan.is_file():
+        return None
+    scale = str(read_json(plan).get("sweep", "")).removeprefix("reproduce-fig3-")
+    return scale if scale in SCALES else None
+
+
 def reproduce(
     out: Path, scale: str = "full", *, resume: bool = False, workers: int | None = None, progress: bool = True
 ) -> dict[str, Any]:
@@ -148,7 +165,7 @@ def export(
     trials = _trial_dirs(out, experiment, finished_only)
     root = out / RESULTS_DIR / experiment.name
     for psi, k, folder in tqdm(
-        trials, desc=f"evaluate {experiment.name}", disable=not progress, unit="trial"
+        trials, desc=f"evaluate {experiment.name}", disable=None if progress else True, unit="trial"
     ):
         evaluation = folder / EVALUATION_FILE
         if not evaluation.is_file() or read_json(evaluation).get("episodes") != episodes:
@@ -186,7 +203,7 @@ def evaluate_trial(folder: Path, episodes: int) -> dict[str, Any]:
 def load_results(root: Path) -> dict[float, list[dict[str, Any]]]:
     """The per-trial files of one environment: ``{psi: [{"trial", "steps", "score", "final_score",
     "evaluation"}, ...]}``, trials in order."""
-    from safevar.experiments.safe_ppo_run import load_trial
+    from safevar.experiments.psi_runs import load_trial
 
     if not root.is_dir():
         raise NotADirectoryError(f"no results folder {root}")
@@ -268,6 +285,9 @@ def analyse(root: Path, out: Path, *, reps: int = 2000, env_id: str | None = Non
             "std_ratio": ratio.value,
             "std_ratio_ci95": [ratio.low, ratio.high],
         }
+        detectable = stats.detectable_ratios(base, finals[entry["psi"]])
+        if detectable is not None:  # what the test could have found at this number of trials
+            entry["spread_test"]["detectable_std_ratio"] = detectable.to_json()
     summary = {
         "env": env_id,
         "score": "mean raw return of the last 100 training episodes; std: sample std (ddof=1) across trials",
@@ -283,25 +303,26 @@ def analyse(root: Path, out: Path, *, reps: int = 2000, env_id: str | None = Non
 def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from safevar.experiments.safe_ppo_run import _colour, score_figure, std_figure
+    from safevar.experiments.deep_family import psi_colour, score_axes, std_axes
 
-    save_figure(score_figure(curves, env_id), out / "score.png", dpi=100)
-    save_figure(std_figure(per_psi, env_id), out / "score_std.png", dpi=100)
-    fig = score_figure(curves, env_id)
-    ax = fig.axes[0]
+    save_figure(score_axes(curves, env_id).figure, out / "score.png", dpi=100)
+    save_figure(std_axes(per_psi, env_id).figure, out / "score_std.png", dpi=100)
+    # The paper's inset bar chart, as a panel of its own beside the curves: inside the axes it covered the bands.
+    fig, (ax, bars_ax) = plt.subplots(1, 2, figsize=(10, 4.2), gridspec_kw={"width_ratios": [3, 1]})
+    score_axes(curves, env_id, ax=ax)
     ax.set_title(f"Fig. 3, Safe PPO on {env_id}: score, mean \u00b11 std across trials")
-    inset = ax.inset_axes([0.62, 0.13, 0.35, 0.32])
     values = [row["averaged_across_trial_std"] for row in per_psi]
-    colours = [_colour(row["psi"], [r["psi"] for r in per_psi]) for row in per_psi]
-    bars = inset.bar(range(len(values)), values, color=colours)
-    inset.bar_label(bars, fmt="%.0f", fontsize=7)
+    colours = [psi_colour(row["psi"], [r["psi"] for r in per_psi]) for row in per_psi]
+    bars = bars_ax.bar(range(len(values)), values, color=colours)
+    bars_ax.bar_label(bars, fmt="%.0f", fontsize=8)
     finite = [v for v in values if np.isfinite(v)]
     if finite and max(finite) > 0:
-        inset.set_ylim(0, 1.35 * max(finite))
-    inset.set_xticks(range(len(values)), [f"{row['psi']:g}" for row in per_psi], fontsize=7)
-    inset.set_title("averaged across-trial std", fontsize=8)
-    inset.set_xlabel("psi", fontsize=7)
-    inset.tick_params(labelsize=7)
+        bars_ax.set_ylim(0, 1.2 * max(finite))
+    bars_ax.set_xticks(range(len(values)), [f"{row['psi']:g}" for row in per_psi])
+    bars_ax.set_title("across-trial std,\naveraged over training", fontsize=10)
+    bars_ax.set_xlabel("psi")
+    bars_ax.set_ylabel("std of score across trials")
+    fig.tight_layout()
     save_figure(fig, out / "fig3.png", dpi=110)
     plt.close("all")
 
@@ -325,3 +346,7 @@ def print_summary(summaries: dict[str, dict[str, Any]], file: Any = None) -> Non
                 f"{p:>8.3f}",
                 file=file,
             )
+        for row in summary["psi"]:
+            power = row.get("spread_test", {}).get("detectable_std_ratio")
+            if power is not None:
+                print(f"psi {row['psi']:g} against psi 0: {power['sentence']}", file=file)

@@ -52,8 +52,13 @@ def add_frontier(
         front = fronts[gamma]
         if front is None:
             run.update(frontier_distance=None, frontier_mean_at_std=None)
+            if run.get("std_budget") is not None:
+                run["budget_frontier_gap"] = None
             continue
         run.update(frontier_fields(front, run[MEANS], run[STDS]))
+        if run.get("std_budget") is not None:  # what the budget's best policy would have: the frontier at B
+            best = exact.frontier_mean_at(front, run["std_budget"])
+            run["budget_frontier_gap"] = float(np.mean(best - np.asarray(run[MEANS], dtype=float)))
         points[label] = list(zip(run[MEANS], run[STDS], strict=True))
     if len(fronts) != 1 or not points:
         return

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from safevar.experiments.algorithms import JobSpec, get
-from safevar.io import read_json, write_json, write_npz
+from safevar.io import read_json, read_npz, write_json, write_npz
 
 RUNNING, DONE, FAILED, RESULT = "running.json", "done.json", "failed.json", "result.npz"
 
@@ -129,6 +129,16 @@ def _alive(pid: Any, host: Any) -> bool | None:
     return True
 
 
+def job_folders(job: JobSpec, state_dir: Path) -> list[Path]:
+    """The folders that hold a job's files and no other job's: its state folder and, for a job of some of a
+    point's trials, their folders ``workdir/trial-<k>`` (the point's ``workdir`` is shared with its other jobs);
+    a job of the whole point owns its ``workdir``."""
+    from safevar.experiments.psi_runs import trial_folder
+
+    workdir = Path(job.workdir)
+    owned = [workdir / trial_folder(k) for k in job.trials] if job.trials else [workdir]
+    return [state_dir, *(folder for folder in owned if folder != state_dir)]
+
+
 def load_result(state_dir: Path) -> dict[str, np.ndarray]:
-    with np.load(state_dir / RESULT) as data:
-        return {k: data[k] for k in data.files}
+    return read_npz(state_dir / RESULT)

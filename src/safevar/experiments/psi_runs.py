@@ -1,89 +1,26 @@
-"""What the deep agents' train commands (``safevar train safe-ppo``, ``safevar train deep-safe-oc``) share: the
-command itself (:func:`run_command`: start or resume a run of trials per psi in ``--out``, on the local pool of
-:mod:`safevar.experiments.sweep`), the collecting of a finished run for ``safevar report`` (:func:`collect_run`) and
-the reading of their trial folders (:func:`read_table`, :func:`load_trial`, :func:`merge_point`). Each command's
-module says what differs: its config class, its ``sweep.json``, its folders.
+"""The folders and files of runs with trials per psi, which the deep family
+(:mod:`safevar.experiments.deep_family`) and ``reproduce fig3`` share: the folder names (:func:`psi_folder`,
+:func:`trial_folder`), the collecting of a finished run for ``safevar report`` (:func:`collect_run`, with the
+evaluation episodes of ``safevar evaluate``, :func:`with_evaluation`) and the reading of a trial folder
+(:func:`read_table`, :func:`load_trial`, :func:`merge_point`).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
-import os
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.config import config_from_args, config_to_dict, psi_text
+from safevar.config import psi_text
 from safevar.experiments.algorithms import Point
 from safevar.experiments.evaluate_run import EVALUATION_FILE
-from safevar.io import read_json, write_json
+from safevar.io import read_json
 
 SWEEP_FILE = "sweep.json"
-
-
-def run_command(
-    args: argparse.Namespace,
-    config_class: type,
-    *,
-    read_sweep_file: Callable[[Path], tuple[Any, list[Any], int]],
-    experiment_of: Callable[[Any, list[Any], int], Any],
-    workdir_of: Callable[[Path], Any],
-    check: Callable[[Any, str, dict, dict], None],
-    print_summary: Callable[[dict[str, Any]], None],
-    jobs_at_once: Callable[[int, int], int],
-    distinct: Callable[[Any], Hashable] = lambda psi: psi,
-    record: dict[str, Any] | None = None,
-    jobs_dir: str = ".jobs",
-) -> int:
-    """Start the run ``args`` describe in ``args.out`` (``--psi``, ``--trials`` and the config flags), or with
-    ``--resume`` continue the one there as it was configured; then print its summary.
-
-    ``read_sweep_file(out)`` reads a run's ``(base config, psi values, trials)`` back; ``experiment_of`` makes the
-    one-experiment sweep and ``workdir_of(out)`` its job folders; ``check`` validates the base config before
-    anything is written (a bad env fails there); ``jobs_at_once(psi values, trials)`` caps ``--workers``; two psi
-    values with one ``distinct`` key are refused; ``record`` goes first into ``sweep.json``, before the base
-    config, the psi values and the trials.
-    """
-    from safevar.experiments import sweep
-
-    out: Path = args.out
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    if workers < 1:  # checked before anything is written
-        raise ValueError(f"--workers must be >= 1, got {workers}")
-    if args.resume:
-        if not (out / SWEEP_FILE).is_file():
-            raise FileNotFoundError(f"nothing to resume: no {SWEEP_FILE} in {out}")
-        given = [f.name for f in dataclasses.fields(config_class) if getattr(args, f.name, None) is not None]
-        if given or args.psi is not None or args.trials is not None:
-            raise ValueError("--resume continues the run as it was configured; pass only --out and --workers")
-        base, psis, trials = read_sweep_file(out)
-    else:
-        if (out / SWEEP_FILE).exists():
-            raise ValueError(
-                f"{out} already holds a run: pass --resume to continue it, or choose another --out"
-            )
-        psis = list(args.psi) if args.psi is not None else [0.0]
-        trials = 1 if args.trials is None else args.trials
-        if trials < 1:
-            raise ValueError(f"--trials must be >= 1, got {trials}")
-        if len({distinct(p) for p in psis}) != len(psis):
-            raise ValueError("--psi values must be distinct")
-        for psi in psis:  # validate every config before anything starts
-            config_from_args(config_class, args, psi=psi)
-        base = config_from_args(config_class, args, psi=psis[0])
-        check(base, base.env, {}, {"trials": trials})  # a bad env fails here
-        contents = {"config": config_to_dict(base), "psi": psis, "trials": trials}
-        write_json(out / SWEEP_FILE, {**(record or {}), **contents})
-    summary = sweep.run_here(
-        experiment_of(base, psis, trials), out, out / jobs_dir, workdir_of=workdir_of(out),
-        workers=min(workers, jobs_at_once(len(psis), trials)),
-    )  # fmt: skip
-    print_summary(summary)
-    return 0
 
 
 def collect_run(

@@ -5,8 +5,9 @@ A ``DIR`` is a sweep directory (every experiment in it), a ``safevar train safe-
 ``reproduce all`` directory (its ``fig1`` and ``oc``). For every experiment: per grid point the mean and IQM of the trials' final scores with
 stratified bootstrap 95% intervals, the across-trial std with its interval, and the within-policy std and CVaR of
 the test rollouts where the algorithm has them; then each point with psi > 0 against the point with psi = 0 and
-the same other values: the ratio of the stds, a Brown-Forsythe test of 'psi lowers the spread' and the
-probability of improvement. Where the final policies have test rollouts (Safe PPO on FrozenPointMass, the
+the same other values: the ratio of the stds, a Brown-Forsythe test of 'psi lowers the spread', the
+probability of improvement, and the power of the spread tests at the points' numbers of trials (the std ratio
+they detect with 80% power, :func:`stats.detectable_ratios`). Where the final policies have test rollouts (Safe PPO on FrozenPointMass, the
 evaluation episodes of ``safevar evaluate`` in a deep ``train`` directory's ``evaluation.json``), a risk
 table per experiment (test mean, within-policy std, CVaR, across-trial std, Sharpe ratio, with ``--mv-lambda L``
 the mean-variance objective J, and the algorithm's per-trial figures such as the frozen share), each with its
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,7 @@ import numpy as np
 
 from safevar.analysis import stats
 from safevar.analysis.risk import cvar
-from safevar.experiments.algorithms import REGISTRY, Point, ReportData, get
+from safevar.experiments.algorithms import Point, ReportData, get, recorded_algorithm
 from safevar.io import atomic_open, save_figure
 
 ALPHA = 0.05
@@ -101,14 +103,17 @@ def _sweep_sections(out: Path) -> list[Section]:
 
 
 def _run_section(out: Path) -> Section | None:
-    """The run of a ``train`` or ``reproduce`` directory, read by the algorithm that wrote it; None if none did."""
-    for name in REGISTRY:
-        algorithm = get(name)
-        found = algorithm.read_run(out) if algorithm.read_run is not None else None
-        if found is not None:
-            env, points = found
-            return Section(out, out.resolve().name, name, env, [(p, algorithm.report(p)) for p in points])
-    return None
+    """The run of a ``train`` or ``reproduce`` directory, read by the algorithm it records having written it
+    (:func:`safevar.experiments.algorithms.recorded_algorithm`); None if it records none."""
+    name = recorded_algorithm(out)
+    if name is None:
+        return None
+    algorithm = get(name)
+    found = algorithm.read_run(out) if algorithm.read_run is not None else None
+    if found is None:
+        return None
+    env, points = found
+    return Section(out, out.resolve().name, name, env, [(p, algorithm.report(p)) for p in points])
 
 
 def label(values: dict[str, Any]) -> str:
@@ -155,7 +160,12 @@ def comparison(base: ReportData, safe: ReportData, name: str, reps: int) -> tupl
         f"{stats.describe_p(test.p_two_sided)}); the probability that a trial with it scores higher than one "
         f"without is {poi.text(2)}."
     )
-    numbers = {"std_baseline": s0, "std": s1, "ratio": ratio, "test": test, "probability_of_improvement": poi}
+    detectable = stats.detectable_ratios(base.spread, safe.spread, alpha=ALPHA)
+    if detectable is not None:  # what the test could have found: its power beside its verdict
+        power = detectable.sentence()
+        sentence += f" {power[0].upper()}{power[1:]}."
+    numbers = {"std_baseline": s0, "std": s1, "ratio": ratio, "test": test, "probability_of_improvement": poi,
+               "detectable": detectable}  # fmt: skip
     return sentence, numbers
 
 
@@ -317,17 +327,19 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
     fig, ax = plt.subplots(figsize=(7.5, 5))
     labels: list[tuple[str, float, float]] = []
     for i, (section, risks) in enumerate(sections):
-        xs, ys = [], []
         for name, entry in risks.items():
             rr = entry["risk"]
             x, y = rr.within_std, rr.mean
             ax.errorbar([x.value], [y.value], xerr=[[x.value - x.low], [x.high - x.value]],
                         yerr=[[y.value - y.low], [y.high - y.value]], fmt="o", color=colour(i), capsize=3)  # fmt: skip
             labels.append((name, x.value, y.value))
-            xs.append(x.value)
-            ys.append(y.value)
-        name = section.name if section.name == section.algorithm else f"{section.name} ({section.algorithm})"
-        ax.plot(xs, ys, color=colour(i), alpha=0.6, label=name)
+        title = section.name if section.name == section.algorithm else f"{section.name} ({section.algorithm})"
+        lines = tradeoff_lines([p for p, _ in section.points if label(p.values) in risks])
+        for j, (fixed, members) in enumerate(lines):
+            xs = [risks[label(p.values)]["risk"].within_std.value for p in members]
+            ys = [risks[label(p.values)]["risk"].mean.value for p in members]
+            name = title if len(lines) == 1 else f"{title}, {fixed}"
+            ax.plot(xs, ys, color=colour(i), alpha=0.6, linestyle=LINESTYLES[j % len(LINESTYLES)], label=name)
     ax.autoscale_view()
     for (name, x, y), dy in zip(labels, label_offsets(ax, labels, fontsize=7), strict=True):
         ax.annotate(name, (x, y), textcoords="offset points", xytext=(LABEL_OFFSET[0], dy), fontsize=7)
@@ -338,6 +350,28 @@ def draw_tradeoff(sections: list[tuple[Section, dict[str, dict[str, Any]]]], pat
     ax.legend(fontsize="small", title="95% bootstrap intervals over trials")
     ax.grid(alpha=0.3)
     save_figure(fig, path)
+
+
+LINESTYLES = ("-", "--", ":", "-.")
+
+
+def tradeoff_lines(points: list[Point]) -> list[tuple[str, list[Point]]]:
+    """How ``tradeoff.png`` joins an experiment's points: along its risk knob (psi where it varies, else the first
+    grid value that does), in the knob's order, one line per combination of the other grid values (a two-factor
+    grid joined in grid order zig-zags and reads like a frontier); ``(the other values as a label, points)``."""
+    keys = list(points[0].values) if points else []
+    varying = [k for k in keys if len({json.dumps(p.values.get(k)) for p in points}) > 1]
+    along = "psi" if "psi" in varying else (varying[0] if varying else None)
+    groups: dict[str, list[Point]] = {}
+    for point in points:
+        others = {k: v for k, v in point.values.items() if k != along and k in varying}
+        groups.setdefault(label(others), []).append(point)
+
+    def knob(point: Point) -> Any:
+        value = point.values.get(along, 0)
+        return sum(value) if isinstance(value, list | tuple) else value
+
+    return [(fixed, sorted(members, key=knob)) for fixed, members in groups.items()]
 
 
 LABEL_OFFSET = (5.0, 4.0)  # points right of and above its data point, where a point's label goes first

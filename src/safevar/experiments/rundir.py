@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -22,37 +22,129 @@ from safevar.config import psi_text
 from safevar.envs import ENV_ID
 from safevar.envs.four_rooms import MAPS
 from safevar.envs.model import TabularModel, make_model
-from safevar.io import read_json
+from safevar.io import make_temp_dir, read_json, read_npz
+
+# What a staging folder's name adds to the run's (".NAME.partial-XXXXXXXX"), and its lock file's (".NAME.lock").
+_STAGE_EXTRA = len(".") + len(".partial-") + 8
 
 
 def check_destination(out: str | os.PathLike, overwrite: bool) -> Path:
-    """Refuse, before any work is done, to replace a directory that already holds something."""
+    """Refuse, before any work is done, to replace a directory that already holds something, the current
+    directory (or one above it), or a name too long for the staging folder beside it."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} exists and is not a directory")
+    absolute = Path(os.path.abspath(out))
+    blocking = next((p for p in absolute.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise ValueError(f"--out {out}: {blocking} is a file, not a folder")
+    if absolute == Path.cwd() or absolute in Path.cwd().parents:
+        raise ValueError(
+            f"--out {out} is the current directory or holds it; name a new folder, e.g. --out {out}/run"
+        )
+    parent = _existing_parent(absolute)
+    longest = _name_max(parent) - _STAGE_EXTRA
+    if len(os.fsencode(absolute.name)) > longest:
+        raise ValueError(f"--out {out}: the folder name is too long for this filesystem ({len(os.fsencode(absolute.name))}"
+                         f" bytes; at most {longest}, since the staging folder beside it adds {_STAGE_EXTRA})")  # fmt: skip
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise ValueError(f"--out {out} already holds results; choose another directory or pass --overwrite")
     return out
 
 
+def _existing_parent(path: Path) -> Path:
+    for parent in path.parents:
+        if parent.is_dir():
+            return parent
+    return Path("/")  # pragma: no cover - the root always exists
+
+
+def _name_max(directory: Path) -> int:
+    try:
+        return os.pathconf(directory, "PC_NAME_MAX")
+    except (OSError, ValueError):  # not told: the usual limit
+        return 255
+
+
+_HELD: dict[Path, int] = {}  # run directories this process has locked, and how many times (a lock nests)
+
+
+@contextlib.contextmanager
+def run_lock(out: str | os.PathLike) -> Iterator[None]:
+    """Hold the lock of the run directory ``out`` for the block, so that a second safevar process on it (a second
+    ``train`` to the same ``--out``, two ``--resume`` of one run) is refused with one line instead of racing this
+    one. The lock is an ``flock`` on ``.NAME.lock`` beside ``out``: the OS releases it when the process dies, so a
+    crash or a kill never leaves a stale lock. It nests within one process."""
+    absolute = Path(os.path.abspath(out))
+    if absolute in _HELD:
+        _HELD[absolute] += 1
+        try:
+            yield
+        finally:
+            _HELD[absolute] -= 1
+        return
+    path = absolute.parent / f".{absolute.name}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode("ascii", "replace").strip()
+            os.close(fd)
+            who = f" (pid {holder})" if holder else ""
+            raise ValueError(f"{out} is in use by another safevar process{who}; wait for it to finish, or choose "
+                             "another directory") from None  # fmt: skip
+        try:
+            current = os.stat(path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            current = False
+        if current:
+            break
+        os.close(fd)  # its holder removed this file as it let go: lock the new one
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode("ascii"))
+    _HELD[absolute] = 1
+    try:
+        yield
+    finally:
+        del _HELD[absolute]
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(
+                path
+            )  # before the unlock: a process waiting on this file sees it gone and opens a new one
+        os.close(fd)
+
+
 @contextlib.contextmanager
 def staged_run(out: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a staging directory; on success it replaces ``out`` (the old one is removed only after the move)."""
+    """Yield a staging directory; on success it replaces ``out`` (the old one is removed only after the move).
+
+    ``out`` is locked meanwhile (:func:`run_lock`). A directory that was empty or absent at the start and holds
+    something at the end (filled by another program) is never replaced: the run is kept beside it instead."""
     out = check_destination(out, overwrite)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        yield stage
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / "run")
-    os.replace(stage, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    with run_lock(out):
+        out = check_destination(out, overwrite)  # again, now that no other safevar process can change it
+        held_results = out.exists() and any(out.iterdir())
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = make_temp_dir(f".{Path(os.path.abspath(out)).name}.partial-", out.parent)
+        try:
+            yield stage
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+        if out.exists() and any(out.iterdir()) and not held_results and not overwrite:
+            kept = out.parent / f"{Path(os.path.abspath(out)).name}.kept-{stage.name.rsplit('-', 1)[-1]}"
+            os.replace(stage, kept)
+            raise ValueError(f"--out {out} was filled by another program while this run trained; it is left as it "
+                             f"is, and this run's results are in {kept}")  # fmt: skip
+        old = None
+        if out.exists():
+            old = make_temp_dir(f".{Path(os.path.abspath(out)).name}.old-", out.parent)
+            os.replace(out, old / "run")
+        os.replace(stage, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def add_env_arguments(parser: argparse.ArgumentParser) -> None:
@@ -208,8 +300,7 @@ def read_tabular_run(
         raise ValueError(f"{path} is not the config of a {algorithm} run")
     varying = [k for k in configs[0] if k != "psi" and any(c.get(k) != configs[0][k] for c in configs)]
     values = [{"psi": c["psi"], **{k: c[k] for k in varying}} for c in configs]
-    with np.load(out / "returns.npz") as data:
-        arrays = {k: data[k] for k in data.files}
+    arrays = read_npz(out / "returns.npz")
     if arrays.get("discounted_returns", np.empty(0)).shape[:1] != (len(configs),):
         raise ValueError(f"{out / 'returns.npz'} does not hold the {len(configs)} points of {path}")
     return record, configs, values, arrays

@@ -1,4 +1,6 @@
-"""``safevar train safe-oc``: one batch of trials per psi, written to a run directory (as ``train safe-ac``).
+"""``safevar train safe-oc``: one batch of trials per psi, written to a run directory (as ``train safe-ac``). This
+module is also Safe OC's description of itself to the registry (:data:`FAMILY`, :data:`ALGORITHM`): the tabular
+family (:mod:`safevar.experiments.tabular_family`) does the rest.
 
 ``--psi`` takes several values, one batch each; a value is a number (the same psi for every option) or one number per
 option joined by commas (``--psi 0 0.01 0,0,0.02,0.02``).
@@ -19,44 +21,32 @@ Files in ``DIR/``:
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safevar.analysis.metrics import last_window, window_mean
-from safevar.config import add_config_arguments, config_from_args, config_to_dict, psi_text
+from safevar.analysis.metrics import window_mean
+from safevar.config import config_to_dict, psi_text
 from safevar.envs.model import TabularModel
-from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
-from safevar.experiments.frontier_report import add_frontier
-from safevar.experiments.rundir import (
-    add_env_arguments,
-    check_tabular,
-    config_record,
-    exact_summary,
-    learning_summary,
-    model_for,
-    model_from_args,
-    psi_label,
-    psi_slug,
-    read_tabular_points,
-    remember_model,
-    staged_run,
-)
-from safevar.io import save_figure, write_json, write_npz
+from safevar.experiments.rundir import exact_summary, learning_summary, psi_label, psi_slug
+from safevar.experiments.tabular_family import TabularFamily
+from safevar.io import save_figure
 from safevar.tabular import option_model, safe_oc
-from safevar.tabular.presets import PRESETS, preset_overrides
+from safevar.tabular.budget import budget_summary
 from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
 
+NAME = "safe-oc"
 PAPER_PSIS = (0.0, 0.01)
-TEST_EPISODES = 100
+RETURNS_ARRAYS = (  # returns.npz after psi and before the test phase's arrays
+    "returns", "discounted_returns", "abs_td_errors", "option_switches", "episode_lengths", "frozen_steps", "theta",
+    "nu", "kappa", "q_u", "q_omega", "sigma", "intra_policy", "termination", "option_policy",
+)  # fmt: skip
 
 
-def parse_psi(text: str) -> float | tuple[float, ...]:
+def parse_psi(text: Any) -> float | tuple[float, ...]:
     """``"0.1"`` -> 0.1; ``"0,0,0.1,0.1"`` -> one value per option."""
     try:
         values = tuple(float(x) for x in str(text).split(","))
@@ -65,191 +55,32 @@ def parse_psi(text: str) -> float | tuple[float, ...]:
     return values[0] if len(values) == 1 else values
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--psi",
-        nargs="+",
-        default=[str(p) for p in PAPER_PSIS],
-        help="psi values, one batch each; a value is a number or one number per option joined by commas "
-        "(default 0 0.01)",
-    )
-    parser.add_argument("--out", default="runs/safe-oc", help="run directory (default runs/safe-oc)")
-    parser.add_argument("--overwrite", action="store_true", help="replace a run directory that holds results")
-    parser.add_argument(
-        "--test-episodes", type=int, default=TEST_EPISODES, help="test trajectories per trial"
-    )
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    parser.add_argument(
-        "--preset",
-        default="paper",
-        help=f"named setting: {', '.join(PRESETS['safe-oc'])} (default paper; flags override it)",
-    )
-    add_env_arguments(parser)
-    add_config_arguments(parser, safe_oc.Config, exclude=("psi",), group_title="Safe OC config")
+def sample(model: TabularModel, result: safe_oc.Result, config: safe_oc.Config, episodes: int) -> Rollouts:
+    """Test rollouts of every trial's final options (:func:`safevar.tabular.safe_oc.sample_rollouts`)."""
+    return safe_oc.sample_rollouts(result, episodes)
 
 
-def run(args: argparse.Namespace) -> int:
-    psis = [parse_psi(p) for p in args.psi]
-    preset = preset_overrides("safe-oc", args.preset, safe_oc.Config, {**vars(args), "psi": psis[0]})
-    base = config_from_args(
-        safe_oc.Config, args, psi=psis[0], **preset
-    )  # --psi is ours, not the config's list
-    configs = [dataclasses.replace(base, psi=p) for p in psis]  # validates every psi before any work
-    if args.test_episodes < 1:
-        raise ValueError(f"--test-episodes must be >= 1, got {args.test_episodes}")
-    model, env_kwargs = model_from_args(args)
-    summary = run_sweep(
-        configs, model, Path(args.out), env=args.env, env_kwargs=env_kwargs, overwrite=args.overwrite,
-        test_episodes=args.test_episodes, progress=not args.quiet,
+def resample(
+    model: TabularModel, arrays: dict, index: int, config: safe_oc.Config, episodes: int
+) -> Rollouts:
+    """The same rollouts drawn again from point ``index`` of a run directory's ``returns.npz``."""
+    return sample_option_rollouts(
+        model, arrays["intra_policy"][index], arrays["termination"][index], arrays["option_policy"][index],
+        episodes, seed=config.seed, gamma=config.gamma, max_steps=config.max_steps,
     )  # fmt: skip
-    print_summary(summary, Path(args.out))
-    return 0
 
 
-def reproduce_oc(out_dir: str | Path, progress: bool = True, overwrite: bool = False) -> dict:
-    """The paper's Safe OC setting: Four Rooms, 4 options, psi 0 and 0.01, 100 trials of the default config
-    (the shipped sweep ``reproduce-oc.toml``)."""
-    from safevar.experiments import reproduce
-
-    return reproduce.run_target("oc", Path(out_dir), progress=progress, overwrite=overwrite)
-
-
-def run_sweep(
-    configs: list[safe_oc.Config],
-    model: TabularModel,
-    out: Path,
-    *,
-    env: str = safe_oc.DEFAULT_ENV,
-    env_kwargs: dict[str, Any] | None = None,
-    overwrite: bool = False,
-    test_episodes: int = TEST_EPISODES,
-    progress: bool = True,
-) -> dict:
-    """Train every config (one job each, in this process), measure, and write the run directory; returns the
-    summary."""
-    from safevar.experiments import sweep
-
-    env_kwargs = env_kwargs or {}
-    remember_model(env, env_kwargs, model)
-    experiment = sweep.Experiment(
-        "safe-oc", "safe-oc", env, env_kwargs, {"test_episodes": test_episodes},
-        [(config_to_dict(c), {"psi": config_to_dict(c)["psi"]}) for c in configs],
-    )  # fmt: skip
-    with staged_run(out, overwrite) as stage:
-        summary = sweep.run_here(experiment, stage, stage / ".jobs", progress=progress)
-        shutil.rmtree(stage / ".jobs")
-    return summary
-
-
-# ------------------------------------------------------------------------------- the algorithm, for the sweeps
-
-
-def run_job(job: JobSpec, config: safe_oc.Config, workdir: Path, progress: Any) -> tuple[dict, dict]:
-    """One job: all the trials of one config in one compiled batch, then the test rollouts of every trial."""
-    model = model_for(job.env, job.env_kwargs)
-    result = safe_oc.train(config, model, progress=bool(progress))
-    rollouts = safe_oc.sample_rollouts(result, job.options["test_episodes"])
-    arrays = {**pack(result, "result."), **pack(rollouts, "rollouts."), "seconds": np.array(result.seconds)}
-    return arrays, {}
-
-
-def load_point(point: Point, model: TabularModel) -> tuple[safe_oc.Result, Rollouts]:
-    """The ``(Result, Rollouts)`` of a finished point, rebuilt from its job's arrays."""
-    arrays = point.arrays[0]
-    result = unpack(safe_oc.Result, arrays, "result.", config=point.config, seed=point.config.seed,
-                    seconds=float(arrays["seconds"]), model=model)  # fmt: skip
-    return result, unpack(Rollouts, arrays, "rollouts.")
-
-
-def write_outputs(
-    out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
-) -> dict:
-    """config.json, returns.npz and the figures of finished points; returns the summary (``summary.json``)."""
-    env = env or safe_oc.DEFAULT_ENV
-    model = model_for(env, env_kwargs)
-    configs = [p.config for p in points]
-    test_episodes = options["test_episodes"]
-    record = config_record(
-        "safe-oc", config_to_dict(configs[0]), [config_to_dict(c)["psi"] for c in configs], env, env_kwargs,
-        test_episodes,
-    )  # fmt: skip
-    if any(set(p.values) - {"psi"} for p in points):
-        record["points"] = [config_to_dict(c) for c in configs]
-    write_json(out / "config.json", record)
-    results = [load_point(p, model) for p in points]
-    runs = [summarise(result, rollouts) for result, rollouts in results]
+def returns_arrays(configs: list[safe_oc.Config], results: list) -> dict[str, np.ndarray]:
+    """``returns.npz``: psi per option, the per-episode arrays and the final tables; then the test phase's visits
+    and recorded trajectory of each trial."""
     stack = lambda name: np.stack([getattr(r, name) for r, _ in results])  # noqa: E731
-    write_npz(
-        out / "returns.npz",
-        psi=np.stack([c.psi_per_option for c in configs]),
-        **{
-            name: stack(name)
-            for name in (
-                "returns",
-                "discounted_returns",
-                "abs_td_errors",
-                "option_switches",
-                "episode_lengths",
-                "frozen_steps",
-                "theta",
-                "nu",
-                "kappa",
-                "q_u",
-                "q_omega",
-                "sigma",
-                "intra_policy",
-                "termination",
-                "option_policy",
-            )
-        },  # fmt: skip
-        test_visits=np.stack([ro.visits for _, ro in results]),
-        test_trajectory_states=np.stack([ro.trajectory_states for _, ro in results]),
-        test_trajectory_options=np.stack([ro.trajectory_options for _, ro in results]),
-    )
-    from safevar.experiments.safe_ac_run import point_labels
-
-    labels = point_labels(points)
-    legend = [psi_label(c.psi) for c in configs] if labels is None else [label for label, _ in labels]
-    add_frontier(out, model, [c.gamma for c in configs], runs, legend)
-    draw_figures(out, model, results, labels)
-    return {"algorithm": "safe-oc", "env": env, "runs": runs}
-
-
-def report_data(point: Point) -> ReportData:
-    """Discounted return per episode; final score: the mean over the last 100 episodes of each trial."""
-    arrays = point.arrays[0]
-    curves = arrays["result.discounted_returns"]
-    return ReportData(curves=curves, final=last_window(curves).mean(axis=1), x=np.arange(1, curves.shape[1] + 1),
-                      x_label="episode", y_label="discounted return", spread=last_window(curves),
-                      rollouts=arrays.get("rollouts.discounted_returns"))  # fmt: skip
-
-
-def read_run(out: Path) -> tuple[str, list[Point]] | None:
-    """The points of a ``train safe-oc`` or ``reproduce oc`` directory, for ``safevar report``; None when ``out``
-    is not one (:func:`safevar.experiments.rundir.read_tabular_points`)."""
-
-    def sample(
-        model: TabularModel, arrays: dict, index: int, config: safe_oc.Config, episodes: int
-    ) -> Rollouts:
-        return sample_option_rollouts(
-            model, arrays["intra_policy"][index], arrays["termination"][index], arrays["option_policy"][index],
-            episodes, seed=config.seed, gamma=config.gamma, max_steps=config.max_steps,
-        )  # fmt: skip
-
-    return read_tabular_points(out, "safe-oc", safe_oc.Config, sample)
-
-
-ALGORITHM = Algorithm(
-    name="safe-oc",
-    config_class=lambda: safe_oc.Config,
-    run_job=run_job,
-    write_outputs=write_outputs,
-    report=report_data,
-    options={"test_episodes": TEST_EPISODES},
-    check=check_tabular,
-    default_env=safe_oc.DEFAULT_ENV,
-    read_run=read_run,
-)
+    return {
+        "psi": np.stack([c.psi_per_option for c in configs]),
+        **{name: stack(name) for name in RETURNS_ARRAYS},
+        "test_visits": np.stack([ro.visits for _, ro in results]),
+        "test_trajectory_states": np.stack([ro.trajectory_states for _, ro in results]),
+        "test_trajectory_options": np.stack([ro.trajectory_options for _, ro in results]),
+    }
 
 
 def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
@@ -262,13 +93,14 @@ def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
         (option_model.option_model(result.model, beta, mu), option_model.flat_policy(pi))
         for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
     )
+    exact = exact_summary(option_models, config.gamma)
     return {
         "psi": config_to_dict(config)["psi"],
         "trials": config.trials,
         "episodes": config.episodes,
         **learning_summary(result.returns, result.discounted_returns),
         "frozen_visit_fraction": float(rollouts.frozen_visit_fraction.mean()),
-        **exact_summary(option_models, config.gamma),
+        **exact,
         "transitions": int(result.steps.sum()),
         "seconds": round(result.seconds, 4),
         "option_switches_per_episode": window_mean(result.option_switches),
@@ -277,6 +109,10 @@ def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
         "options": config.options,
         "policy_over_options": config.policy_over_options,
         "mean_episode_length_last100": window_mean(result.episode_lengths),
+        # with a std budget: the share of trials that meet it, each trial's final psi (safevar.tabular.budget)
+        **budget_summary(
+            config, exact["exact_start_return_std_per_trial"], result.psi_final, result.return_std_trace[:, -1]
+        ),
         "mean_abs_td_last100": window_mean(result.abs_td_errors),
     }
 
@@ -391,3 +227,13 @@ def print_summary(summary: dict, out: Path, file=None) -> None:
         "of the active option per episode",
         file=file,
     )
+
+
+FAMILY = TabularFamily(
+    name=NAME, title="Safe OC", agent=safe_oc, paper_psis=PAPER_PSIS, parse_psi=parse_psi, psi_type=None,
+    psi_help="psi values, one batch each; a value is a number or one number per option joined by commas "
+    "(default 0 0.01)", hooks=sys.modules[__name__],
+)  # fmt: skip
+ALGORITHM = FAMILY.algorithm()
+add_arguments, run = FAMILY.add_arguments, FAMILY.run  # the train command
+run_sweep, load_point, read_run = FAMILY.run_sweep, FAMILY.load_point, FAMILY.read_run

@@ -7,6 +7,7 @@ import argparse
 import collections
 from pathlib import Path
 
+from safevar.experiments.cluster import NO_STORAGE_NOTE, RAY_FILE
 from safevar.experiments.jobs import state_of
 from safevar.io import read_json
 
@@ -28,10 +29,19 @@ def job_states(out: Path) -> list[tuple[str, str, str]]:
         raise FileNotFoundError(f"no {PLAN_FILE} in {out}: not a sweep directory")
     plan = read_json(plan_path)
     try:
-        jobs = [(job["id"], plan_path.parent / job["state"]) for job in plan["jobs"]]
+        jobs = [(job_name(job), plan_path.parent / job["state"]) for job in plan["jobs"]]
     except (KeyError, TypeError):
         raise ValueError(f"{plan_path} is not a sweep plan") from None
     return [(job_id, *state_of(state)) for job_id, state in jobs]
+
+
+def job_name(job: dict) -> str:
+    """A job as ``status`` lists it: its id, which names the first of its trials (``psi0/trial-0``), with the range
+    when it trains several (``psi0/trial-0..19``)."""
+    trials = job.get("trials") or []
+    if len(trials) > 1 and str(job["id"]).endswith(f"-{trials[0]}"):
+        return f"{job['id']}..{trials[-1]}"
+    return str(job["id"])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,4 +51,14 @@ def run(args: argparse.Namespace) -> int:
         print(f"{job_id:<{width}}  {state:<7}  {detail}".rstrip())
     counts = collections.Counter(state for _, state, _ in rows)
     print(", ".join(f"{counts[s]} {s}" for s in STATES) + f" ({len(rows)} jobs)")
+    if counts["done"] < len(rows) and ray_without_storage(args.dir):
+        print(f"note: {NO_STORAGE_NOTE}")
     return 0
+
+
+def ray_without_storage(out: Path) -> bool:
+    """Whether the sweep in ``out`` last ran on Ray with no ``--storage`` (its ``ray.json`` says so)."""
+    try:
+        return (out / RAY_FILE).is_file() and read_json(out / RAY_FILE).get("storage") is None
+    except (OSError, ValueError, AttributeError):
+        return False

@@ -27,6 +27,7 @@ backend and number of workers).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.resources
 import itertools
@@ -43,13 +44,13 @@ from typing import Any
 
 from safevar import __version__
 from safevar.config import config_from_dict, config_to_dict
-from safevar.experiments import backends
+from safevar.experiments import backends, cluster
 from safevar.experiments.algorithms import REGISTRY, Algorithm, JobSpec, Point, get
 from safevar.experiments.jobs import DONE, load_result
 from safevar.io import read_json, write_json
 
 PLAN_FILE, SUMMARY_FILE, TIMINGS_FILE, JOBS_DIR = "plan.json", "summary.json", "timings.json", "jobs"
-EXPERIMENT_KEYS = {"name", "algorithm", "env", "env_kwargs", "config", "grid"}
+EXPERIMENT_KEYS = {"name", "algorithm", "env", "env_kwargs", "config", "grid", "trials_per_job"}
 TOP_KEYS = {"name", "experiment"}
 
 
@@ -63,6 +64,7 @@ class Experiment:
     env_kwargs: dict[str, Any]
     options: dict[str, Any]
     points: list[tuple[dict[str, Any], dict[str, Any]]]  # (config dict, grid values) per point
+    trials_per_job: int | None = None  # a smaller batch than the algorithm's (shorter jobs, each resumable)
 
     def configs(self) -> list[Any]:
         cls = get(self.algorithm).config_class()
@@ -277,7 +279,20 @@ def _experiment(table: dict[str, Any], index: int, lines: _Lines) -> Experiment:
                 algorithm.check(config_from_dict(cls, config_dict), env, env_kwargs, options)
             except ValueError as exc:
                 raise lines.error(str(exc), index, "env" if "env" in table else None) from None
-    return Experiment(name, algorithm_name, env, env_kwargs, options, points)
+    per_job = table.get("trials_per_job")
+    if per_job is not None:
+        most = algorithm.trials_per_job
+        if most is None:
+            raise lines.error(
+                f"{algorithm_name} runs a point as one job: no trials_per_job", index, "trials_per_job"
+            )
+        if type(per_job) is not int or not 1 <= per_job <= most:
+            raise lines.error(
+                f"trials_per_job must be an integer from 1 to {most}, got {json.dumps(per_job)}",
+                index,
+                "trials_per_job",
+            )
+    return Experiment(name, algorithm_name, env, env_kwargs, options, points, per_job)
 
 
 def _culprit(cls: type, fixed: dict, values: dict) -> tuple[str | None, str | None]:
@@ -335,7 +350,8 @@ def plan(
         if algorithm.trials_per_job is None:
             groups: list[tuple[int, ...]] = [()]
         else:
-            trials, k = int(experiment.options["trials"]), algorithm.trials_per_job
+            trials = int(experiment.options["trials"])
+            k = experiment.trials_per_job or algorithm.trials_per_job
             groups = [tuple(range(i, min(i + k, trials))) for i in range(0, trials, k)]
         for group in groups:
             job_id = point_id if not group else f"{point_id}/trial-{group[0]}"
@@ -345,6 +361,9 @@ def plan(
                 trials=group, workdir=workdir,
             )  # fmt: skip
             jobs.append((job, state_root / job_id))
+    if experiment.trials_per_job is not None:  # an explicit split runs group by group: every point's first
+        order = {j.id: (j.trials[0], j.point) for j, _ in jobs}  # batch, then every point's second, ...
+        jobs.sort(key=lambda pair: order[pair[0].id])
     return jobs
 
 
@@ -387,8 +406,11 @@ def execute_jobs(
     progress: bool = True,
     in_process: bool = False,
     retries: int = 2,
+    context: dict[str, Any] | None = None,
+    connect_timeout: float = backends.CONNECT_TIMEOUT,
 ) -> dict[str, dict[str, Any]]:
-    """Run every job that has not finished; return the status of each job by id."""
+    """Run every job that has not finished; return the status of each job by id. ``context``: the Ray backend's
+    (:func:`safevar.experiments.cluster.prepare`)."""
     statuses: dict[str, dict[str, Any]] = {}
     todo = []
     for job, state in jobs:
@@ -406,7 +428,7 @@ def execute_jobs(
     def report(job: dict[str, Any], status: dict[str, Any]) -> None:
         statuses[job["id"]] = status
         bar.update(1)
-        if status["status"] == "failed":
+        if status["status"] == "failed" and not in_process:  # in process, run_here's error says it once
             bar.write(f"safevar: job {job['id']} failed: {status.get('reason')}", file=sys.stderr)
 
     try:
@@ -415,7 +437,8 @@ def execute_jobs(
         elif backend == "local":
             backends.run_local(todo, report, workers or os.cpu_count() or 1, retries=retries)
         elif backend == "ray":
-            backends.run_ray(todo, report, workers, address=address, retries=retries)
+            backends.run_ray(todo, report, workers, address=address, retries=retries, context=context,
+                             connect_timeout=connect_timeout)  # fmt: skip
         else:
             raise ValueError(f"unknown backend {backend!r}; known: {', '.join(backends.BACKENDS)}")
     finally:
@@ -473,11 +496,15 @@ def run_sweep(
     resume: bool = False,
     progress: bool = True,
     retries: int = 2,
+    storage: str | None = None,
+    connect_timeout: float = backends.CONNECT_TIMEOUT,
 ) -> dict[str, Any]:
     """Run a sweep into ``out`` (resuming it when asked); return the combined summary.
 
     Without ``resume`` the folder must be new or empty; with it, it must hold a plan of the same sweep, and only the
-    jobs without ``done.json`` run.
+    jobs without ``done.json`` run. On Ray, ``storage`` is where the jobs keep their checkpoints (a place every node
+    reaches; :mod:`safevar.experiments.cluster`); the cluster is reached (``connect_timeout``) before anything is
+    written.
     """
     if workers is not None and workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
@@ -494,16 +521,20 @@ def run_sweep(
             raise ValueError(
                 f"{out} holds a different sweep's plan; resume it with the sweep file it was run with"
             )
-    else:
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise ValueError(
-                f"--out {out} already holds results; pass --resume to continue it, or choose another"
-            )
-        write_json(out / PLAN_FILE, record)
-        (out / "sweep.toml").write_text(sweep.source, encoding="utf-8")
-    statuses = execute_jobs(
-        jobs, backend=backend, workers=workers, address=address, progress=progress, retries=retries
-    )
+    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(
+            f"--out {out} already holds results; pass --resume to continue it, or choose another"
+        )
+    if storage is not None:
+        cluster.open_storage(storage)  # an unknown scheme is one line before anything is written
+    ray = backend == "ray"
+    with backends.ray_session(address, workers, connect_timeout) if ray else contextlib.nullcontext():
+        if not resume:
+            write_json(out / PLAN_FILE, record)
+            (out / "sweep.toml").write_text(sweep.source, encoding="utf-8")
+        context = cluster.prepare(out, sweep.name, address, storage, resume) if ray else None
+        statuses = execute_jobs(jobs, backend=backend, workers=workers, address=address, progress=progress,
+                                retries=retries, context=context, connect_timeout=connect_timeout)  # fmt: skip
     failed = sorted(job_id for job_id, s in statuses.items() if s["status"] != "done")
     write_json(out / TIMINGS_FILE, {
         job.id: {k: statuses[job.id].get(k) for k in ("seconds", "attempts", "host", "finished")}
@@ -533,25 +564,34 @@ def run_here(
     """Run one experiment for a ``train``/``reproduce`` command and write its run directory into ``out``.
 
     ``workers`` 1 runs the jobs in this process (with the algorithm's own progress bars); more use the local pool.
+    ``out`` is locked meanwhile (:func:`safevar.experiments.rundir.run_lock`: a second process is refused).
     """
-    jobs = plan(experiment, out, workdir_of=workdir_of, state_root=state_root)
-    write_json(state_root / PLAN_FILE, _plan_record(Sweep(experiment.name, [experiment]), jobs, state_root))
-    statuses = execute_jobs(jobs, workers=workers, progress=progress, in_process=workers == 1)
-    for job, _ in jobs:
-        status = statuses[job.id]
-        if status["status"] != "done":
-            raise JobsFailed(f"{job.id}: {status.get('reason')}")
-    return write_experiment(experiment, jobs, out, timing=timing)
+    from safevar.experiments.rundir import run_lock
+
+    with run_lock(out):
+        jobs = plan(experiment, out, workdir_of=workdir_of, state_root=state_root)
+        write_json(state_root / PLAN_FILE, _plan_record(Sweep(experiment.name, [experiment]), jobs, state_root))
+        statuses = execute_jobs(jobs, workers=workers, progress=progress, in_process=workers == 1)
+        for job, _ in jobs:
+            status = statuses[job.id]
+            if status["status"] != "done":
+                raise JobsFailed(f"{job.id}: {status.get('reason')}")
+        return write_experiment(experiment, jobs, out, timing=timing)
 
 
 # ------------------------------------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("sweep", metavar="SWEEP.toml", help="a sweep file, or the name of a shipped one "
-                        "(example-safe-ac, example-safe-ppo, reproduce-fig1, reproduce-oc)")  # fmt: skip
+    shipped = ", ".join(name.removesuffix(".toml") for name in shipped_names())
+    parser.add_argument("sweep", metavar="SWEEP.toml", help=f"a sweep file, or the name of a shipped one ({shipped})")
     parser.add_argument("--out", type=Path, help="sweep directory (default: runs/<sweep name>)")
     parser.add_argument("--backend", choices=backends.BACKENDS, default="local",
                         help="local: a process pool on this machine (default); ray: Ray tasks")  # fmt: skip
     parser.add_argument("--address", help="ray: address of an existing cluster (default: a local instance)")
+    parser.add_argument("--storage", metavar="URI",
+                        help="ray: where jobs keep their checkpoints, a place every node reaches (a shared path, "
+                        "file://, s3://, gs://); without it a retry on another node starts its job again")  # fmt: skip
+    parser.add_argument("--connect-timeout", type=float, default=backends.CONNECT_TIMEOUT, metavar="S",
+                        help="ray: seconds to wait for the address to answer and for a free CPU (default 30)")  # fmt: skip
     parser.add_argument(
         "--workers", type=int, help="jobs at once (default: one per core / the cluster's CPUs)"
     )
@@ -570,6 +610,10 @@ def run(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else Path("runs") / sweep.name
     if args.address and args.backend != "ray":
         raise ValueError("--address is for --backend ray")
+    if args.storage and args.backend != "ray":
+        raise ValueError("--storage is for --backend ray (the local pool keeps checkpoints in --out)")
+    if not args.connect_timeout > 0:
+        raise ValueError(f"--connect-timeout must be > 0 seconds, got {args.connect_timeout:g}")
     if args.retries < 0:
         raise ValueError(f"--retries must be >= 0, got {args.retries}")
     if args.check:
@@ -577,9 +621,13 @@ def run(args: argparse.Namespace) -> int:
             for job, _ in plan(experiment, out):
                 print(job.id)
         return 0
+    from safevar.experiments.rundir import run_lock
+
     try:
-        combined = run_sweep(sweep, out, backend=args.backend, workers=args.workers, address=args.address,
-                       resume=args.resume, progress=not args.quiet, retries=args.retries)  # fmt: skip
+        with run_lock(out):  # a second sweep or --resume on the same folder is refused, not raced
+            combined = run_sweep(sweep, out, backend=args.backend, workers=args.workers, address=args.address,
+                                 resume=args.resume, progress=not args.quiet, retries=args.retries,
+                                 storage=args.storage, connect_timeout=args.connect_timeout)  # fmt: skip
     except JobsFailed as exc:
         print(f"safevar: {exc}", file=sys.stderr)
         return 1

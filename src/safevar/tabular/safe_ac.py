@@ -65,7 +65,9 @@ Choices the paper leaves open, and where this differs from the authors' code (do
   ``grad J - psi g'(V - b) grad V`` of the start-state moments. ``Result.sigma`` holds V. The penalty is in squared
   variance units, so psi must be far smaller than for the other estimators (see the README).
 - Each trial has its own random stream (:mod:`safevar.tabular.sampling`) and all trials run in parallel threads of
-  one compiled kernel; the same config and seed give the same arrays bit for bit. :func:`train_reference` is the
+  one compiled kernel; the same config and seed give the same arrays bit for bit. With ``std_budget`` set, psi is each trial's
+own Lagrange multiplier, moved once per episode toward the spread the budget allows (:mod:`safevar.tabular.budget`);
+without it every number is what it was before the budget existed. :func:`train_reference` is the
   same algorithm as plain Python, one step at a time, and the tests hold the fast kernel to it.
 """
 
@@ -83,6 +85,8 @@ from numpy.typing import NDArray
 
 from safevar.config import arg, check
 from safevar.envs.model import TabularModel, make_model
+from safevar.finite import run_episodes_checked
+from safevar.tabular import budget
 from safevar.tabular.sampling import sample_probs, sample_start, sample_step, softmax_row, trial_seeds
 
 VARIANCE_ESTIMATORS = ("direct", "indirect", "tamar")
@@ -91,7 +95,30 @@ DEFAULT_ENV = "safevar/FourRooms-v0"
 
 @dataclass(frozen=True)
 class Config:
-    psi: float = arg(0.0, "variance penalty psi >= 0 (0 is the risk-neutral actor-critic)")
+    psi: float = arg(
+        0.0,
+        "variance penalty psi >= 0 (0 is the risk-neutral actor-critic); with std_budget, the multiplier's start",
+    )
+    std_budget: float | None = arg(
+        None,
+        "std budget B on the discounted return from the start distribution (the units of the exact evaluator's G "
+        "and summary.json's): psi becomes each trial's own multiplier, moved once per episode by projected dual "
+        "ascent until the running std of the trial's discounted returns meets B (safevar.tabular.budget); unset "
+        "or 0: a fixed psi",
+    )
+    lr_psi: float = arg(
+        0.0001, "std_budget only: the multiplier's step per episode, psi += lr_psi (std_hat / B - 1)"
+    )
+    psi_max: float = arg(
+        0.1,
+        "std_budget only: the multiplier is kept in [0, psi_max]; a fixed psi of 0.15 already costs 5.7 of mean "
+        "on the paper's map with the frontier preset and 0.2 costs 30 (benchmarks/budget_frontier.py)",
+    )
+    spread_rate: float = arg(
+        0.01,
+        "step of the running mean and second moment of each trial's discounted episode returns, whose variance is "
+        "Var_hat (a window of about 1 / spread_rate episodes)",
+    )
     gamma: float = arg(0.99, "discount factor in [0, 1]")
     lam: float = arg(
         0.6,
@@ -156,6 +183,7 @@ class Config:
         check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
         check(self.trace_cutoff >= 0, f"trace_cutoff must be >= 0, got {self.trace_cutoff}")
         check(self.tamar_threshold >= 0, f"tamar_threshold must be >= 0, got {self.tamar_threshold}")
+        budget.check_config(self)
 
     @property
     def gamma_bar(self) -> float:
@@ -184,6 +212,10 @@ class Result:
     episode_lengths: NDArray[np.int64]  # [trials, episodes]
     frozen_steps: NDArray[np.int64]  # [trials, episodes]: steps that started in a frozen cell
     steps: NDArray[np.int64]  # [trials]: transitions per trial
+    # [trials, episodes]: psi after each episode's multiplier step (constant without std_budget) and the running std
+    # of the discounted returns up to that episode (Var_hat's root, safevar.tabular.budget)
+    psi_trace: NDArray[np.float64]
+    return_std_trace: NDArray[np.float64]
     config: Config
     seed: int
     seconds: float
@@ -211,12 +243,15 @@ def _initial_tables(config: Config, model: TabularModel) -> Tables:
         mc_mean=np.full(shape, config.q_init),
         mc_var=np.full(shape, config.sigma_init),
         theta=np.full(shape, config.theta_init),
+        psi=np.full(config.trials, float(config.psi)),
+        return_moments=np.zeros((config.trials, budget.MOMENTS)),
     )
 
 
 def _outputs(config: Config):
     shape = (config.trials, config.episodes)
-    return np.zeros(shape), np.zeros(shape), np.zeros(shape, np.int64), np.zeros(shape, np.int64)
+    ints = np.zeros(shape, np.int64), np.zeros(shape, np.int64)
+    return np.zeros(shape), np.zeros(shape), *ints, np.zeros(shape), np.zeros(shape)
 
 
 def _result(config: Config, model: TabularModel, tables: Tables, curves: Curves, seconds: float) -> Result:
@@ -236,6 +271,8 @@ def _result(config: Config, model: TabularModel, tables: Tables, curves: Curves,
         episode_lengths=curves.episode_lengths,
         frozen_steps=curves.frozen_steps,
         steps=curves.steps,
+        psi_trace=curves.psi,
+        return_std_trace=curves.return_std,
         config=config,
         seed=config.seed,
         seconds=seconds,
@@ -264,7 +301,6 @@ class Hyper(NamedTuple):
     lr_sigma: float
     lr_theta: float
     temperature: float
-    psi: float
     decay_q: float  # trace decay of Q, gamma * lambda
     decay_sigma: float  # trace decay of the variance critic, gamma_bar
     trace_cutoff: float
@@ -272,10 +308,15 @@ class Hyper(NamedTuple):
     estimator: int  # DIRECT, INDIRECT or TAMAR
     tamar_threshold: float
     max_steps: int
+    budget: float  # B; 0: no budget, psi stays fixed
+    lr_psi: float
+    psi_max: float
+    spread_rate: float
 
 
 class Tables(NamedTuple):
-    """The learned tables, ``[trials, S, A]`` each; the kernel updates them in place.
+    """The learned tables, ``[trials, S, A]`` each (psi and the return moments per trial); the kernel updates them
+    in place.
 
     Each variance estimator learns its own tables and leaves the others at their initial values.
     """
@@ -286,6 +327,8 @@ class Tables(NamedTuple):
     mc_mean: NDArray[np.float64]  # tamar: J, the Monte Carlo mean of the return
     mc_var: NDArray[np.float64]  # tamar: V, the Monte Carlo variance of the return
     theta: NDArray[np.float64]
+    psi: NDArray[np.float64]  # [trials]: each trial's psi (the multiplier, with std_budget)
+    return_moments: NDArray[np.float64]  # [trials, 3]: the discounted returns' running moments (budget)
 
 
 class Curves(NamedTuple):
@@ -295,6 +338,8 @@ class Curves(NamedTuple):
     discounted_returns: NDArray[np.float64]
     episode_lengths: NDArray[np.int64]
     frozen_steps: NDArray[np.int64]
+    psi: NDArray[np.float64]  # psi after the episode's multiplier step
+    return_std: NDArray[np.float64]  # the running std of the discounted returns after the episode
     steps: NDArray[np.int64]
 
 
@@ -321,7 +366,6 @@ def hyper(config: Config) -> Hyper:
         lr_sigma=float(config.lr_sigma),
         lr_theta=float(config.lr_theta),
         temperature=float(config.temperature),
-        psi=float(config.psi),
         decay_q=float(config.gamma * config.lam),
         decay_sigma=float(config.gamma_bar),
         trace_cutoff=float(config.trace_cutoff),
@@ -329,6 +373,10 @@ def hyper(config: Config) -> Hyper:
         estimator=_ESTIMATOR_CODES[config.variance],
         tamar_threshold=float(config.tamar_threshold),
         max_steps=int(config.max_steps),
+        budget=budget.kernel_budget(config),
+        lr_psi=float(config.lr_psi),
+        psi_max=float(config.psi_max),
+        spread_rate=float(config.spread_rate),
     )
 
 
@@ -353,10 +401,20 @@ def train(
     curves = Curves(*_outputs(config), np.zeros(config.trials, np.int64))
     rng = trial_seeds(config.seed, config.trials)
     started = time.perf_counter()
-    bar = tqdm(total=config.episodes, desc=f"safe-ac psi={config.psi:g}", unit="ep", disable=not progress)
+    bar = tqdm(
+        total=config.episodes,
+        desc=f"safe-ac psi={config.psi:g}",
+        unit="ep",
+        disable=None if progress else True,  # on a terminal only
+    )
+
+    def run(first: int, count: int) -> None:
+        _train_kernel(env_arrays, h, tables, curves, rng, first, count)
+
     for first in range(0, config.episodes, chunk_episodes):
         count = min(chunk_episodes, config.episodes - first)
-        _train_kernel(env_arrays, h, tables, curves, rng, first, count)
+        run_episodes_checked(run, first, count, [*tables, rng, curves.steps], tables._asdict(),
+                             f"safe-ac psi={config.psi:g}")  # fmt: skip
         bar.update(count)
     bar.close()
     return _result(config, model, tables, curves, time.perf_counter() - started)
@@ -369,6 +427,7 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
     # (its TD error is 0, so sigma keeps its initial value) and learns J and V at the end of each episode.
     critic = tables.second_moment[t] if h.estimator == INDIRECT else tables.sigma[t]
     mc_mean, mc_var = tables.mc_mean[t], tables.mc_var[t]
+    moments = tables.return_moments[t]
     # The model's arrays as locals: read through the tuple inside the loop, each access costs a reference count
     # (measured: the traced kernel 4% slower).
     next_state, cum_prob, reward_mean, reward_std, terminal, start_cum, frozen = env
@@ -387,6 +446,7 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
     path_a = np.empty(h.max_steps if tamar else 0, np.int64)
     path_r = np.empty(h.max_steps if tamar else 0)
     for ep in range(first, first + count):
+        psi = tables.psi[t]  # the multiplier moves between episodes only
         s = sample_start(rng, t, start_cum)
         a = sample_probs(rng, t, pi[s])
         ret, disc_ret, discount, n_active, n_frozen, k = 0.0, 0.0, 1.0, 0, 0, 0
@@ -446,7 +506,7 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
                 penalty = critic[s, a] - q[s, a] * q[s, a]
             else:
                 penalty = threshold_penalty(mc_var[s, a], h.tamar_threshold)
-            step = h.lr_theta * (q[s, a] - h.psi * penalty)
+            step = h.lr_theta * (q[s, a] - psi * penalty)
             for b in range(A):
                 indicator = 1.0 if b == a else 0.0
                 theta[s, b] += step * (indicator - pi[s, b])
@@ -466,6 +526,11 @@ def _run_trial(t, env, h, tables, curves, rng, first, count):
         curves.episode_lengths[t, ep] = k
         curves.frozen_steps[t, ep] = n_frozen
         curves.steps[t] += k
+        std_hat = budget.running_std(moments, disc_ret, h.spread_rate)
+        psi = budget.dual_step(psi, std_hat, h.budget, h.lr_psi, h.psi_max)
+        tables.psi[t] = psi
+        curves.psi[t, ep] = psi
+        curves.return_std[t, ep] = std_hat
 
 
 @njit(cache=True)
@@ -524,6 +589,7 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
             tables.theta[t],
         )
         mc_mean, mc_var = tables.mc_mean[t], tables.mc_var[t]
+        moments = tables.return_moments[t]
         probs = np.empty(A)
 
         def act(state: int, theta=theta, probs=probs, t=t) -> int:
@@ -584,7 +650,7 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 else:
                     excess = max(0.0, mc_var[s, a] - h.tamar_threshold)
                     penalty = excess * excess  # max(0, V - b)^2
-                step = h.lr_theta * (q[s, a] - h.psi * penalty)
+                step = h.lr_theta * (q[s, a] - tables.psi[t] * penalty)
                 pi_s = np.empty(A)
                 softmax_row(theta[s], h.temperature, pi_s)
                 theta[s] += step * (np.eye(A)[a] - pi_s)
@@ -593,6 +659,10 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 if done:
                     break
             curves.steps[t] += curves.episode_lengths[t, ep]
+            # The multiplier: one projected dual-ascent step per episode on the running variance of the returns.
+            std_hat = budget.running_std(moments, curves.discounted_returns[t, ep], h.spread_rate)
+            tables.psi[t] = budget.dual_step(tables.psi[t], std_hat, h.budget, h.lr_psi, h.psi_max)
+            curves.psi[t, ep], curves.return_std[t, ep] = tables.psi[t], std_hat
             if config.variance == "tamar":  # every-visit Monte Carlo J and V, in visiting order
                 g, returns = 0.0, []
                 for _, _, r in reversed(path):

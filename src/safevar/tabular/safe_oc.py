@@ -108,7 +108,9 @@ temperature 1, 21-22), the intra-option baseline on, and psi = 0.01 as the safe 
 past the goal's value: measured here, the agent then rarely reaches the goal).
 
 Each trial has its own random stream (:mod:`safevar.tabular.sampling`); all trials run as parallel threads of one
-compiled kernel and the same config and seed give the same arrays bit for bit. :func:`train_reference` is the same
+compiled kernel and the same config and seed give the same arrays bit for bit. With ``std_budget`` set, psi is each trial's
+own Lagrange multiplier, moved once per episode toward the spread the budget allows (:mod:`safevar.tabular.budget`);
+without it every number is what it was before the budget existed. :func:`train_reference` is the same
 algorithm in plain Python; the tests hold the kernel to it step for step.
 """
 
@@ -124,6 +126,8 @@ from numpy.typing import NDArray
 
 from safevar.config import arg, check, psi_text
 from safevar.envs.model import TabularModel, make_model
+from safevar.finite import run_episodes_checked
+from safevar.tabular import budget
 from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
 from safevar.tabular.sampling import (
     sample_probs,
@@ -145,6 +149,22 @@ class Config:
     psi: float | tuple[float, ...] = arg(
         0.0,
         "variance penalty psi >= 0: one number, or one value per option (0 is the risk-neutral Option-Critic)",
+    )
+    std_budget: float | None = arg(
+        None,
+        "std budget B on the discounted return from the start distribution (the units of the exact evaluator's G "
+        "and summary.json's): psi becomes each trial's own multiplier (every option's psi_w moves by the same "
+        "step), moved once per episode by projected dual ascent until the running std of the trial's discounted "
+        "returns meets B (safevar.tabular.budget); unset or 0: a fixed psi",
+    )
+    lr_psi: float = arg(
+        0.00002, "std_budget only: the multiplier's step per episode, psi_w += lr_psi (std_hat / B - 1)"
+    )
+    psi_max: float = arg(0.05, "std_budget only: each psi_w is kept in [0, psi_max]")
+    spread_rate: float = arg(
+        0.01,
+        "step of the running mean and second moment of each trial's discounted episode returns, whose variance is "
+        "Var_hat (a window of about 1 / spread_rate episodes)",
     )
     options: int = arg(4, "number of options")
     gamma: float = arg(0.99, "discount factor in [0, 1]")
@@ -227,6 +247,7 @@ class Config:
         check(self.episodes >= 1, f"episodes must be >= 1, got {self.episodes}")
         check(self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
         check(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
+        budget.check_config(self)
 
     @property
     def gamma_bar(self) -> float:
@@ -270,6 +291,11 @@ class Result:
     episode_lengths: NDArray[np.int64]  # [trials, episodes]
     frozen_steps: NDArray[np.int64]  # [trials, episodes]: steps that started in a frozen cell
     steps: NDArray[np.int64]  # [trials]: transitions per trial
+    # [trials, episodes]: psi after each episode's multiplier step, averaged over the options (constant without
+    # std_budget), and the running std of the discounted returns up to that episode (safevar.tabular.budget)
+    psi_trace: NDArray[np.float64]
+    return_std_trace: NDArray[np.float64]
+    psi_final: NDArray[np.float64]  # [trials, W]: each trial's psi_w at the end
     config: Config
     seed: int
     seconds: float
@@ -400,14 +426,22 @@ def _outputs(config: Config):
         "option_switches": np.zeros(shape, np.int64),
         "episode_lengths": np.zeros(shape, np.int64),
         "frozen_steps": np.zeros(shape, np.int64),
+        "psi_trace": np.zeros(shape),
+        "return_std_trace": np.zeros(shape),
     }
 
 
-def _result(config, model, tables, outs, steps, seconds) -> Result:
+def _multipliers(config: Config) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each trial's psi_w ``[trials, W]`` (its multipliers with a budget) and its running return moments."""
+    psi = np.tile(config.psi_per_option, (config.trials, 1))
+    return psi, np.zeros((config.trials, budget.MOMENTS))
+
+
+def _result(config, model, tables, outs, steps, seconds, psi) -> Result:
     pi, beta, mu = policies(config, tables["theta"], tables["nu"], tables["kappa"], tables["q_omega"])
     return Result(
-        **tables, **outs, intra_policy=pi, termination=beta, option_policy=mu, steps=steps, config=config,
-        seed=config.seed, seconds=seconds, model=model,
+        **tables, **outs, intra_policy=pi, termination=beta, option_policy=mu, steps=steps, psi_final=psi,
+        config=config, seed=config.seed, seconds=seconds, model=model,
     )  # fmt: skip
 
 
@@ -417,6 +451,7 @@ def _scalars(config: Config) -> tuple:
         float(config.lr_intra), float(config.lr_term), float(config.lr_kappa), float(config.temperature),
         float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled",
         CRITIC_BIASES.index(config.critic_bias), bool(config.baseline), float(config.deliberation_cost),
+        budget.kernel_budget(config), float(config.lr_psi), float(config.psi_max), float(config.spread_rate),
     )  # fmt: skip
 
 
@@ -444,34 +479,44 @@ def train(
     outs = _outputs(config)
     steps = np.zeros(config.trials, np.int64)
     rng = trial_seeds(config.seed, config.trials)
-    psi = config.psi_per_option
+    psi, moments = _multipliers(config)
     started = time.perf_counter()
     bar = tqdm(
-        total=config.episodes, desc=f"safe-oc psi={psi_text(config.psi)}", unit="ep", disable=not progress
+        total=config.episodes,
+        desc=f"safe-oc psi={psi_text(config.psi)}",
+        unit="ep",
+        disable=None if progress else True,  # on a terminal only
     )
-    for first in range(0, config.episodes, chunk_episodes):
-        count = min(chunk_episodes, config.episodes - first)
+
+    def run(first: int, count: int) -> None:
         _train_kernel(
             sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum, sp.frozen,
-            *tables.values(), rng, first, count, config.max_steps, psi, *_scalars(config), *outs.values(), steps,
+            *tables.values(), rng, first, count, config.max_steps, psi, moments, *_scalars(config), *outs.values(),
+            steps,
         )  # fmt: skip
+
+    for first in range(0, config.episodes, chunk_episodes):
+        count = min(chunk_episodes, config.episodes - first)
+        run_episodes_checked(run, first, count, [*tables.values(), rng, steps, psi, moments], tables,
+                             f"safe-oc psi={psi_text(config.psi)}")  # fmt: skip
         bar.update(count)
         if on_chunk is not None:
             snapshot = {name: table.copy() for name, table in tables.items()}
             curves = {name: curve.copy() for name, curve in outs.items()}
             seconds = time.perf_counter() - started
-            on_chunk(first + count, _result(config, model, snapshot, curves, steps.copy(), seconds))
+            snapshot_result = _result(config, model, snapshot, curves, steps.copy(), seconds, psi.copy())
+            on_chunk(first + count, snapshot_result)
     bar.close()
-    return _result(config, model, tables, outs, steps, time.perf_counter() - started)
+    return _result(config, model, tables, outs, steps, time.perf_counter() - started, psi)
 
 
 @njit(cache=True)
 def _run_trial(
     t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
     theta, nu, kappa, q_u, q_omega, sigma, q_u_weight, q_omega_weight, sigma_weight, rng, first, count, max_steps,
-    psi, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
-    sampled_td, critic_bias, baseline, xi,
-    returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
+    psi, moments, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature,
+    epsilon, sampled_td, critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate,
+    returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, steps,
 ):  # fmt: skip
     S, W, A = q_u.shape
     # Caches of pi, beta and mu, recomputed row by row whenever their parameters change.
@@ -591,23 +636,32 @@ def _run_trial(
         lengths[t, ep] = k
         frozen_steps[t, ep] = n_frozen
         steps[t] += k
+        # The multipliers: one projected dual-ascent step per episode, every option's by the same error.
+        std_hat = budget.running_std(moments, disc_ret, spread_rate)
+        psi_sum = 0.0
+        for o in range(W):
+            psi[o] = budget.dual_step(psi[o], std_hat, std_budget, lr_psi, psi_max)
+            psi_sum += psi[o]
+        psi_trace[t, ep] = psi_sum / W
+        std_trace[t, ep] = std_hat
 
 
 @njit(parallel=True, cache=True)
 def _train_kernel(
     next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
     theta, nu, kappa, q_u, q_omega, sigma, q_u_weight, q_omega_weight, sigma_weight, rng, first, count, max_steps,
-    psi, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon,
-    sampled_td, critic_bias, baseline, xi,
-    returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
+    psi, moments, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature,
+    epsilon, sampled_td, critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate,
+    returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, steps,
 ):  # fmt: skip
     for t in prange(theta.shape[0]):
         _run_trial(
             t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
             theta[t], nu[t], kappa[t], q_u[t], q_omega[t], sigma[t], q_u_weight[t], q_omega_weight[t],
-            sigma_weight[t], rng, first, count, max_steps, psi, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term,
-            lr_kappa, temperature, option_temperature, epsilon, sampled_td, critic_bias, baseline, xi,
-            returns, discounted, abs_td, switches, lengths, frozen_steps, steps,
+            sigma_weight[t], rng, first, count, max_steps, psi[t], moments[t], mode, gamma, gamma_bar, lr_c, lr_s,
+            lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon, sampled_td, critic_bias, baseline,
+            xi, std_budget, lr_psi, psi_max, spread_rate,
+            returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, steps,
         )  # fmt: skip
 
 
@@ -626,9 +680,11 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
     outs = _outputs(config)
     steps = np.zeros(config.trials, np.int64)
     rng = trial_seeds(config.seed, config.trials)
-    psi, gamma, mode = config.psi_per_option, config.gamma, config.mode
+    psi_all, moments_all = _multipliers(config)
+    gamma, mode = config.gamma, config.mode
     started = time.perf_counter()
     for t in range(config.trials):
+        psi, moments = psi_all[t], moments_all[t]
         theta, nu, kappa = tables["theta"][t], tables["nu"][t], tables["kappa"][t]
         q_u, q_omega, sigma = tables["q_u"][t], tables["q_omega"][t], tables["sigma"][t]
         weight_u, weight_omega = tables["q_u_weight"][t], tables["q_omega_weight"][t]
@@ -740,7 +796,15 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 if done:
                     break
             steps[t] += outs["episode_lengths"][t, ep]
-    return _result(config, model, tables, outs, steps, time.perf_counter() - started)
+            # The multipliers (projected dual ascent on the running std of the discounted returns), once per episode.
+            std_hat = budget.running_std(moments, outs["discounted_returns"][t, ep], config.spread_rate)
+            for o in range(W):
+                psi[o] = budget.dual_step(
+                    psi[o], std_hat, budget.kernel_budget(config), config.lr_psi, config.psi_max
+                )
+            outs["psi_trace"][t, ep] = sum(float(p) for p in psi) / W  # in the kernel's order of addition
+            outs["return_std_trace"][t, ep] = std_hat
+    return _result(config, model, tables, outs, steps, time.perf_counter() - started, psi_all)
 
 
 # ---------------------------------------------------------------------------------------------------------------
