@@ -47,5 +47,8 @@ bench: install
 	$(BIN)/python benchmarks/bench_tabular.py
 	$(BIN)/python benchmarks/bench_safe_oc.py
 
+# numba's on-disk cache (cache=True) does not notice edits to a module a kernel calls (tabular/budget.py,
+# tabular/sampling.py): `make clean` (or deleting src/safevar/tabular/__pycache__/*.nb[ic]) recompiles them.
 clean:
 	rm -rf $(VENV) results site .pytest_cache
+	find src -name '*.nbi' -delete -o -name '*.nbc' -delete
