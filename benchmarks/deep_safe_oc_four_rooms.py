@@ -11,7 +11,7 @@ trial's final options are tables over the model's states (:func:`safevar.deep.sa
 mean and std of the discounted return from the start distribution (:mod:`safevar.exact` on the option model) and the
 exact frozen-visit fraction (expected steps in frozen cells over expected steps per episode, no time limit,
 :func:`safevar.tabular.safe_oc.cell_visits`), as ``safevar train deep-safe-oc`` evaluates them on Four Rooms
-(:mod:`safevar.experiments.deep_oc_four_rooms`, whose functions this script calls). Rewards are scaled by
+(:mod:`safevar.runs.deep_oc_four_rooms`, whose functions this script calls). Rewards are scaled by
 ``--reward-scale`` (default 0.02: the goal pays 1) without return normalisation, so psi here is the tabular agent's
 psi divided by the reward scale (0.5 here is the tabular default 0.01). A pilot, not a result.
 """
@@ -40,8 +40,8 @@ def main() -> None:
     from safevar.deep import safe_oc
     from safevar.envs import OBS_MODE_IDS
     from safevar.envs.four_rooms import observation_space_of
-    from safevar.experiments.deep_oc_four_rooms import exact_figures, four_rooms_env, options_of
     from safevar.io import write_json
+    from safevar.runs.deep_oc_four_rooms import exact_figures, four_rooms_env, options_of
 
     base = safe_oc.Config(
         env=OBS_MODE_IDS[args.obs], options=args.options, total_steps=args.steps, num_envs=8, num_steps=128, num_minibatches=8,

@@ -482,7 +482,7 @@ def test_cli_train_evaluate_resume_and_report_layout(tmp_path, capsys):
     _one_line_error(
         capsys, ["train", "deep-safe-oc", "--psi", "0", "--out", str(out), *FLAGS]
     )  # would overwrite
-    from safevar.experiments.report import _run_section
+    from safevar.report import _run_section
 
     section = _run_section(out)  # safevar report reads it with this algorithm (before Safe PPO's same layout)
     assert section is not None and section.algorithm == "deep-safe-oc" and len(section.points) == 2

@@ -23,8 +23,8 @@ from safevar.deep.safe_oc import (  # noqa: E402
     train_batch,
 )
 from safevar.envs.four_rooms import FourRoomsEnv, build_model, observations_of_states  # noqa: E402
-from safevar.experiments.deep_oc_four_rooms import checkpoint_arrays, four_rooms_env  # noqa: E402
-from safevar.experiments.report import _run_section  # noqa: E402
+from safevar.report import _run_section  # noqa: E402
+from safevar.runs.deep_oc_four_rooms import checkpoint_arrays, four_rooms_env  # noqa: E402
 from safevar.tabular import option_model  # noqa: E402
 from safevar.tabular.rollouts import sample_option_rollouts  # noqa: E402
 

@@ -10,7 +10,7 @@ import pytest
 
 from safevar.analysis import stats
 from safevar.cli import main
-from safevar.experiments import fig3
+from safevar.paper import fig3
 
 
 def write_trial(folder: Path, steps: np.ndarray, score: np.ndarray, returns: np.ndarray, evaluation) -> None:
@@ -105,7 +105,7 @@ def test_bad_fig3_arguments_are_one_line_errors(tmp_path, capsys):
 def test_finished_exports_only_the_batches_that_are_done(tmp_path, capsys, monkeypatch):
     """--finished evaluates and draws the finished jobs of a running reproduction and leaves the others alone."""
     pytest.importorskip("scipy")  # the Brown-Forsythe test: the stats extra
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     out = tmp_path / "fig3"
     jobs = []

@@ -10,7 +10,7 @@ import pytest
 from safevar import cli, exact
 from safevar.analysis.frontier_plots import frontier_axes
 from safevar.envs import build_model
-from safevar.experiments.frontier_report import frontier_fields
+from safevar.runs.frontier_report import frontier_fields
 
 TINY = "\n".join(["wwwww", "w fGw", "w w w", "w   w", "wwwww"])
 
@@ -52,7 +52,7 @@ def test_runs_write_the_frontier(tmp_path, algorithm):
 
 
 def test_no_frontier_with_gamma_one(tmp_path):
-    from safevar.experiments.frontier_report import add_frontier
+    from safevar.runs.frontier_report import add_frontier
 
     runs = [{"exact_start_return_mean_per_trial": [1.0], "exact_start_return_std_per_trial": [0.5]}]
     add_frontier(tmp_path, build_model(TINY), [1.0], runs, ["psi=0"])
@@ -60,7 +60,7 @@ def test_no_frontier_with_gamma_one(tmp_path):
 
 
 def test_runs_of_different_discounts_are_each_held_to_their_own_frontier(tmp_path):
-    from safevar.experiments.frontier_report import add_frontier
+    from safevar.runs.frontier_report import add_frontier
 
     model = build_model(TINY)
     fronts = {g: exact.frontier(model, g) for g in (0.9, 0.99)}

@@ -19,8 +19,10 @@ from pathlib import Path
 
 import pytest
 
-from safevar import cli, io
-from safevar.experiments import reproduce, rundir, status, sweep
+from safevar import cli, io, sweep
+from safevar.paper import reproduce
+from safevar.runs import rundir
+from safevar.sweep import status
 
 TINY = ["--trials", "2", "--episodes", "5"]
 TINY_PPO = [
@@ -72,7 +74,7 @@ def one_line_error(capsys, argv: list[str], code: int = 2) -> str:
 def held_by_another_process(out: Path):
     """A second safevar process holding the lock of run directory ``out`` (released when it is killed)."""
     code = (
-        "import sys, time\nfrom safevar.experiments.rundir import run_lock\n"
+        "import sys, time\nfrom safevar.runs.rundir import run_lock\n"
         "with run_lock(sys.argv[1]):\n    print('held', flush=True)\n    time.sleep(120)\n"
     )
     process = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)

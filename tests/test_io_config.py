@@ -20,8 +20,8 @@ from safevar.config import (
     flag_name,
     psi_text,
 )
-from safevar.experiments.psi_runs import psi_folder
 from safevar.io import atomic_open, read_json, write_csv, write_json, write_npz
+from safevar.runs.psi_runs import psi_folder
 from safevar.tabular.sampling import normal, trial_seeds, uniform
 
 # -- atomic writes -------------------------------------------------------------------------------------------

@@ -169,7 +169,7 @@ def test_cli_trains_mvpi_and_safe_ppo_on_frozen_point_mass_and_evaluates(tmp_pat
     capsys.readouterr()
     assert main(["evaluate", str(out), "--episodes", "4"]) == 0
     assert "psi-0/trial-1" in capsys.readouterr().out
-    from safevar.experiments.report import _run_section
+    from safevar.report import _run_section
 
     # the report keeps the run's own test rollouts, not evaluate's 4 episodes
     ((_, data),) = _run_section(out).points
@@ -209,8 +209,8 @@ def test_a_sweep_keeps_test_returns_of_any_env_when_asked_and_reports_their_risk
     """test_episodes on a non-FrozenPointMass env: each trial's final policy's evaluate() returns, exactly, in the
     job's arrays and summary, no frozen share, and the report's risk table; a negative value is refused."""
     pytest.importorskip("rliable")  # safevar report needs the stats extra
-    from safevar.experiments import sweep
-    from safevar.experiments.jobs import load_result
+    from safevar import sweep
+    from safevar.sweep.jobs import load_result
 
     text = """
 name = "risk"

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 
 from safevar.cli import main
-from safevar.experiments import algorithms
+from safevar.runs import algorithms
 
 TOY_AC = '''
 """A toy tabular agent: Safe AC under another name, with Safe AC's presets."""
 import dataclasses
 
-from safevar.experiments import safe_ac_run
+from safevar.runs import safe_ac_run
 
 FAMILY = dataclasses.replace(safe_ac_run.FAMILY, name="toy-ac", title="Toy AC", presets="safe-ac")
 ALGORITHM = FAMILY.algorithm()
@@ -33,7 +33,7 @@ TOY_PPO = '''
 """A toy deep agent: Safe PPO under another name."""
 import dataclasses
 
-from safevar.experiments import safe_ppo_run
+from safevar.runs import safe_ppo_run
 
 FAMILY = dataclasses.replace(safe_ppo_run.FAMILY, name="toy-ppo", title="Toy PPO")
 ALGORITHM = FAMILY.algorithm()

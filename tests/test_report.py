@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from safevar import report, sweep
 from safevar.cli import main
 from safevar.envs.model import make_model
-from safevar.experiments import report, sweep
-from safevar.experiments.algorithms import get
+from safevar.runs.algorithms import get
 from safevar.tabular import safe_oc
 
 TABULAR = """
@@ -199,7 +199,7 @@ def test_label_offsets_move_overlapping_labels_apart():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from safevar.experiments.report import label_offsets
+    from safevar.report import label_offsets
 
     fig, ax = plt.subplots()
     ax.set_xlim(0, 100)
@@ -214,8 +214,8 @@ def test_label_offsets_move_overlapping_labels_apart():
 def test_tradeoff_joins_points_along_psi_one_line_per_other_value():
     """A two-factor grid (psi x lr_sigma) is joined along psi with lr_sigma fixed, in psi's order, not in grid
     order (which zig-zags across lr_sigma and reads like a frontier)."""
-    from safevar.experiments.algorithms import Point
-    from safevar.experiments.report import tradeoff_lines
+    from safevar.report import tradeoff_lines
+    from safevar.runs.algorithms import Point
 
     grid = [{"psi": psi, "lr_sigma": lr} for lr in (0.01, 0.02) for psi in (0.1, 0.0, 0.05)]
     points = [Point(i, None, values, []) for i, values in enumerate(grid)]

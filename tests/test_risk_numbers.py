@@ -200,7 +200,7 @@ def test_evaluate_records_mean_sample_std_and_cvar_of_its_stored_returns(tmp_pat
     pytest.importorskip("torch")
     from deep_helpers import tiny
     from safevar.deep import safe_ppo
-    from safevar.experiments import evaluate_run
+    from safevar.runs import evaluate_run
 
     config = tiny(safe_ppo.Config, env="Pendulum-v1", max_episode_steps=50)
     run_dirs = [tmp_path / "run" / "psi-0" / f"trial-{s}" for s in (1, 2)]

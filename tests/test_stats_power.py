@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
+from safevar import report
 from safevar.analysis import stats
-from safevar.experiments import fig3, report
+from safevar.paper import fig3
 from test_fig3 import results_tree
 
 NORMAL = stats.pooled_residuals(np.random.default_rng(11).normal(size=100_000))

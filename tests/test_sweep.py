@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from safevar import sweep
 from safevar.cli import main
-from safevar.experiments import sweep
 from safevar.tabular import safe_ac
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
@@ -306,7 +306,7 @@ def test_a_plan_written_before_a_config_gained_a_field_still_resumes():
     import dataclasses
 
     from safevar.config import config_to_dict
-    from safevar.experiments.algorithms import get
+    from safevar.runs.algorithms import get
 
     config = config_to_dict(get("safe-ac").config_class()())
     new = {"jobs": [{"id": "a", "algorithm": "safe-ac", "config": config, "workdir": "x"}]}

@@ -20,10 +20,11 @@ from pathlib import Path
 
 import pytest
 
+from safevar import sweep
 from safevar.cli import main
-from safevar.experiments import cluster, sweep
-from safevar.experiments.jobs import execute
 from safevar.io import read_npz
+from safevar.sweep import cluster
+from safevar.sweep.jobs import execute
 from test_sweep import PPO, SMALL_MAP, SRC, TABULAR, loopback_only, wait_for, write
 
 RAY_ADDRESS = "127.0.0.1:6379"  # in the tests' own network namespace: no other Ray instance can be there

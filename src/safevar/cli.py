@@ -20,8 +20,8 @@ from safevar import __version__
 
 def _commands() -> list[tuple[tuple[str, ...], str, str]]:
     """(command path, module, one-line description) of every command: ``train NAME`` for each registered
-    algorithm (:data:`safevar.experiments.algorithms.REGISTRY`), then the rest."""
-    from safevar.experiments.algorithms import REGISTRY
+    algorithm (:data:`safevar.runs.algorithms.REGISTRY`), then the rest."""
+    from safevar.runs.algorithms import REGISTRY
 
     train = [(("train", name), entry.module, entry.summary) for name, entry in REGISTRY.items()]
     return [COMMANDS[0], *train, *COMMANDS[1:]]
@@ -29,20 +29,20 @@ def _commands() -> list[tuple[tuple[str, ...], str, str]]:
 
 # (command path, module, one-line description); the train commands come from the registry (_commands)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
-    (("env",), "safevar.experiments.env_info", "show an environment's map and the exact return of a policy"),
+    (("env",), "safevar.runs.env_info", "show an environment's map and the exact return of a policy"),
     (
         ("evaluate",),
-        "safevar.experiments.evaluate_run",
+        "safevar.runs.evaluate_run",
         "evaluate a saved Safe PPO or deep Safe OC run: mean, std, CVaR",
     ),
     (
         ("reproduce",),
-        "safevar.experiments.reproduce",
+        "safevar.paper.reproduce",
         "reproduce the paper's figures: fig1, oc, fig3, or all (fig1 and oc)",
     ),
-    (("sweep",), "safevar.experiments.sweep", "run a sweep file: a grid of configs, local pool or Ray"),
-    (("status",), "safevar.experiments.status", "list each job of a sweep: done, running, failed or pending"),
-    (("report",), "safevar.experiments.report", "report.md and figures with bootstrap intervals and tests"),
+    (("sweep",), "safevar.sweep", "run a sweep file: a grid of configs, local pool or Ray"),
+    (("status",), "safevar.sweep.status", "list each job of a sweep: done, running, failed or pending"),
+    (("report",), "safevar.report", "report.md and figures with bootstrap intervals and tests"),
 ]
 
 # Modules of the optional extras: a command that needs a missing one ends with how to install it.
@@ -118,7 +118,7 @@ def _failed(exc: Exception) -> int:
     if isinstance(exc, ModuleNotFoundError):
         return _missing(exc)
     if isinstance(exc, RuntimeError):
-        from safevar.experiments.sweep import JobsFailed
+        from safevar.sweep import JobsFailed
 
         if isinstance(exc, JobsFailed):
             print(f"safevar: {_one_line(exc)}", file=sys.stderr)

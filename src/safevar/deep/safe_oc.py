@@ -5,7 +5,7 @@ targets), the training loop (rollout, critics, update), evaluation. ``train(Conf
 trial; ``train_batch([configs]) -> [Result]`` trains K trials (configs differing only in ``psi`` and ``seed``) in one
 process with a leading trial axis on every network, exactly as :mod:`safevar.deep.safe_ppo` does, and with the same
 shared parts (:mod:`.networks`, :mod:`.normalise`, :mod:`.envs`, :mod:`.checkpoint`, :mod:`.batch`). The command
-line is :mod:`safevar.experiments.deep_safe_oc_run` (``safevar train deep-safe-oc``).
+line is :mod:`safevar.runs.deep_safe_oc_run` (``safevar train deep-safe-oc``).
 
 The agent
 ---------

@@ -8,7 +8,7 @@ trial is a batch of one, through the same code. The shared parts live beside it:
 checkpoints and run folders (:mod:`.checkpoint`), evaluation (:mod:`.evaluation`), and the batch driver that
 both deep agents share (:mod:`.batch`: grouping, run folders, checkpoint and resume of the whole batch, metrics
 rows), to which this module hands its state, one rollout and one update. The command line is in
-:mod:`safevar.experiments.safe_ppo_run`.
+:mod:`safevar.runs.safe_ppo_run`.
 
 The algorithm (paper eq. 1-3 and its appendix; Sherstan et al. 2018 for the direct variance estimate)
 ---------------------------------------------------------------------------------------------------

@@ -105,9 +105,9 @@ _SMALLEST: dict[tuple[int, float], float] = {}
 
 def smallest_std(model: TabularModel, gamma: float) -> float | None:
     """The smallest std of the start return on ``model``'s exact frontier (None where there is none: ``gamma = 1``
-    or more than :data:`safevar.experiments.frontier_report.MAX_STATES` states). The frontier is an achieved lower
+    or more than :data:`safevar.runs.frontier_report.MAX_STATES` states). The frontier is an achieved lower
     bound of the true one, so this is the smallest spread a policy is known to reach."""
-    from safevar.experiments.frontier_report import MAX_STATES
+    from safevar.runs.frontier_report import MAX_STATES
 
     if not gamma < 1.0 or model.n_states > MAX_STATES:
         return None
@@ -147,7 +147,7 @@ TOLERANCE = 1.05  # the "within 1.05 B" share of the summary: the std of the fin
 def budget_summary(config: Any, exact_stds, psi_final, std_estimate_final) -> dict:
     """The budget's ``summary.json`` fields of one point (empty without a budget): the share of trials whose final
     policy's exact std meets B (and 1.05 B), with Wilson 95% intervals, and each trial's final multiplier and
-    running std estimate. The frontier distance at B is added by :mod:`safevar.experiments.frontier_report`."""
+    running std estimate. The frontier distance at B is added by :mod:`safevar.runs.frontier_report`."""
     if not budgeted(config):
         return {}
     budget = float(config.std_budget)

@@ -1,10 +1,10 @@
 """Where jobs run: in this process, in a local pool of worker processes, or as Ray tasks.
 
-Every backend runs :func:`safevar.experiments.jobs.execute` on ``(job, state_dir)`` pairs, so the files a job
+Every backend runs :func:`safevar.sweep.jobs.execute` on ``(job, state_dir)`` pairs, so the files a job
 leaves, and its numbers, are the same on all of them. A worker that dies mid-job (SIGKILL, out of memory) is
 replaced and its job retried, up to ``retries`` times; the retry continues from the job's own checkpoint where the
 algorithm keeps one (Safe PPO), and starts the job again otherwise (the tabular batches, which are seeded). On a
-Ray cluster without a shared filesystem the files travel with the tasks (:mod:`safevar.experiments.cluster`).
+Ray cluster without a shared filesystem the files travel with the tasks (:mod:`safevar.sweep.cluster`).
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from safevar.experiments import cluster
-from safevar.experiments.algorithms import JobSpec
-from safevar.experiments.jobs import execute, one_line, record_failure
+from safevar.runs.algorithms import JobSpec
+from safevar.sweep import cluster
+from safevar.sweep.jobs import execute, one_line, record_failure
 
 Task = tuple[dict[str, Any], str]  # (job dict, state dir)
 Report = Callable[[dict[str, Any], dict[str, Any]], None]  # (job dict, status) after each job
@@ -212,9 +212,9 @@ def run_ray(
 ) -> None:  # fmt: skip
     """The jobs as Ray tasks, on the cluster at ``address`` or on a local Ray instance bound to 127.0.0.1.
 
-    With a ``context`` (:func:`safevar.experiments.cluster.prepare`), a task on a node that cannot see the sweep
+    With a ``context`` (:func:`safevar.sweep.cluster.prepare`), a task on a node that cannot see the sweep
     directory runs its job in a folder of its own and returns its files, which are written here
-    (:mod:`safevar.experiments.cluster`); otherwise each task writes its own files (atomically) and returns a
+    (:mod:`safevar.sweep.cluster`); otherwise each task writes its own files (atomically) and returns a
     small status. Ray retries a task whose worker or node died (``max_retries``); a job that raised is recorded
     as failed, not retried. A cluster left with no CPU for ``connect_timeout`` seconds fails the jobs not done.
     """

@@ -62,10 +62,10 @@ def find_checkpoints(run_dir: Path) -> list[Path]:
 
 def load_any(path: Path) -> tuple[Any, dict[str, Any]]:
     """``(agent module, checkpoint)`` of a checkpoint of any registered deep agent, chosen by the checkpoint's
-    recorded format tag (:func:`safevar.experiments.algorithms.by_checkpoint_format`), then validated by that
+    recorded format tag (:func:`safevar.runs.algorithms.by_checkpoint_format`), then validated by that
     agent's own loader."""
     from safevar.deep.checkpoint import read_checkpoint
-    from safevar.experiments.algorithms import REGISTRY, by_checkpoint_format, get
+    from safevar.runs.algorithms import REGISTRY, by_checkpoint_format, get
 
     contents = read_checkpoint(path)
     tag = contents.get("format") if isinstance(contents, dict) else None

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from safevar.experiments.algorithms import JobSpec, get
 from safevar.io import read_json, read_npz, write_json, write_npz
+from safevar.runs.algorithms import JobSpec, get
 
 RUNNING, DONE, FAILED, RESULT = "running.json", "done.json", "failed.json", "result.npz"
 
@@ -133,7 +133,7 @@ def job_folders(job: JobSpec, state_dir: Path) -> list[Path]:
     """The folders that hold a job's files and no other job's: its state folder and, for a job of some of a
     point's trials, their folders ``workdir/trial-<k>`` (the point's ``workdir`` is shared with its other jobs);
     a job of the whole point owns its ``workdir``."""
-    from safevar.experiments.psi_runs import trial_folder
+    from safevar.runs.psi_runs import trial_folder
 
     workdir = Path(job.workdir)
     owned = [workdir / trial_folder(k) for k in job.trials] if job.trials else [workdir]

@@ -1,6 +1,6 @@
 """``safevar train safe-oc``: one batch of trials per psi, written to a run directory (as ``train safe-ac``). This
 module is also Safe OC's description of itself to the registry (:data:`FAMILY`, :data:`ALGORITHM`): the tabular
-family (:mod:`safevar.experiments.tabular_family`) does the rest.
+family (:mod:`safevar.runs.tabular_family`) does the rest.
 
 ``--psi`` takes several values, one batch each; a value is a number (the same psi for every option) or one number per
 option joined by commas (``--psi 0 0.01 0,0,0.02,0.02``).
@@ -16,7 +16,7 @@ Files in ``DIR/``:
 - ``fig2_visitation.png`` (test-phase visit counts, one heatmap per psi), ``fig4_learning_curves.png`` (return and
   sum of |TD errors| per episode), ``fig5_trajectories.png`` (one sampled trajectory per psi coloured by option),
   ``terminations_<psi>.png`` (beta of each option on the map, trial 0), ``frontier.png`` (the exact risk frontier
-  of the MDP with every trial's final options as a point; :mod:`safevar.experiments.frontier_report`).
+  of the MDP with every trial's final options as a point; :mod:`safevar.runs.frontier_report`).
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ import numpy as np
 from safevar.analysis.metrics import window_mean
 from safevar.config import config_to_dict, psi_text
 from safevar.envs.model import TabularModel
-from safevar.experiments.rundir import exact_summary, learning_summary, psi_label, psi_slug
-from safevar.experiments.tabular_family import TabularFamily
+from safevar.runs.rundir import exact_summary, learning_summary, psi_label, psi_slug
+from safevar.runs.tabular_family import TabularFamily
 from safevar.io import save_figure
 from safevar.tabular import option_model, safe_oc
 from safevar.tabular.budget import budget_summary

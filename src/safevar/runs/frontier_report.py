@@ -1,7 +1,7 @@
 """How far each trial's final policy is from the exact risk frontier: ``summary.json`` fields and ``frontier.png``.
 
 The runners of ``train safe-ac`` and ``train safe-oc`` call :func:`add_frontier` once, with the per-trial exact
-start returns that :func:`safevar.experiments.rundir.exact_summary` recorded.
+start returns that :func:`safevar.runs.rundir.exact_summary` recorded.
 """
 
 from __future__ import annotations

@@ -28,9 +28,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from safevar.experiments.algorithms import JobSpec
-from safevar.experiments.jobs import DONE, FAILED, RUNNING, execute, job_folders, one_line
 from safevar.io import read_json, write_bytes, write_json
+from safevar.runs.algorithms import JobSpec
+from safevar.sweep.jobs import DONE, FAILED, RUNNING, execute, job_folders, one_line
 
 RAY_FILE = "ray.json"  # in --out: the address, the storage and the run's name, and this run's token
 SCRATCH = "safevar-ray"  # under $TMPDIR of a node that cannot see --out
@@ -203,7 +203,7 @@ def sees_driver(out: Path, token: str) -> bool:
 
 
 def run_task(job_data: dict[str, Any], state: str, context: Context, carried: Files) -> dict[str, Any]:
-    """Run one job on this node (:func:`safevar.experiments.jobs.execute`) and return its status; with
+    """Run one job on this node (:func:`safevar.sweep.jobs.execute`) and return its status; with
     ``"files"`` (path relative to ``--out`` -> bytes) when this node cannot see ``--out``."""
     out = Path(context["out"])
     shared = sees_driver(out, context["token"])

@@ -318,7 +318,7 @@ def read_tabular_points(
     policies with the run's seed, which gives the run's own rollouts. They are checked against the test visits the
     run saved; where they differ the point has no rollouts, and the report no within-policy figures."""
     from safevar.config import config_from_dict
-    from safevar.experiments.algorithms import Point
+    from safevar.runs.algorithms import Point
 
     found = read_tabular_run(out, algorithm)
     if found is None:

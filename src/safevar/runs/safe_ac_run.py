@@ -1,6 +1,6 @@
 """``safevar train safe-ac``: one batch of trials per psi, written to a run directory. This module is also Safe AC's
 description of itself to the registry (:data:`FAMILY`, :data:`ALGORITHM`): the tabular family
-(:mod:`safevar.experiments.tabular_family`) does the rest.
+(:mod:`safevar.runs.tabular_family`) does the rest.
 
 Files in ``DIR/`` (the tabular family's):
 - ``config.json``: the algorithm, its config (``psi`` as the list of values run), the environment and its kwargs.
@@ -11,7 +11,7 @@ Files in ``DIR/`` (the tabular family's):
 - ``learning_curves.png`` (Fig. 1a), ``policy_<psi>.png`` for psi = 0 and the largest psi (Fig. 1b, 1c),
   ``visitation_<psi>.png`` for every psi.
 - ``frontier.png``: the exact risk frontier with every trial's final policy as a point, per psi
-  (:mod:`safevar.experiments.frontier_report`, which also adds ``frontier_distance`` to each summary entry).
+  (:mod:`safevar.runs.frontier_report`, which also adds ``frontier_distance`` to each summary entry).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ import numpy as np
 
 from safevar.analysis.metrics import window_mean
 from safevar.envs.model import TabularModel
-from safevar.experiments.rundir import exact_summary, learning_summary, psi_label, psi_slug
-from safevar.experiments.tabular_family import TabularFamily
+from safevar.runs.rundir import exact_summary, learning_summary, psi_label, psi_slug
+from safevar.runs.tabular_family import TabularFamily
 from safevar.io import save_figure
 from safevar.tabular import safe_ac
 from safevar.tabular.budget import budget_summary

@@ -2,9 +2,9 @@
 once. An agent's runner module (``safe_ppo_run``, ``deep_safe_oc_run``) holds one :class:`DeepFamily` that names its
 agent module and says only what differs (its psi syntax, its extra job arrays, its summary and figures); the family
 gives it the command (``add_arguments``, ``run``: start or ``--resume`` a run of trials per psi in ``--out`` on the
-local pool of :mod:`safevar.experiments.sweep`), the run directory's ``sweep.json`` and job folders, a job's batch
+local pool of :mod:`safevar.sweep`), the run directory's ``sweep.json`` and job folders, a job's batch
 with resume from its checkpoints, the checks, the reading back for ``safevar report``, and the
-:class:`~safevar.experiments.algorithms.Algorithm` for the registry.
+:class:`~safevar.runs.algorithms.Algorithm` for the registry.
 
 The agent module (``safevar.deep.safe_ppo``, ``safevar.deep.safe_oc``) provides ``Config``, ``CHECKPOINT_NAME``,
 ``load_checkpoint(path)``, ``train_batch(configs, run_dirs=, resume=, progress=)``, ``evaluate(ckpt, episodes, ...)``
@@ -15,7 +15,7 @@ Layout of ``--out DIR``::
     DIR/sweep.json                    the algorithm, the base config, the psi values and the number of trials
     DIR/psi-<psi>/trial-<k>/          one folder per (psi, trial); trial k uses seed + k for every psi
         config.json  metrics.csv  episodes.csv  checkpoint.pt  tensorboard/
-    DIR/.jobs/                        each job's state: done.json once finished (see safevar.experiments.jobs)
+    DIR/.jobs/                        each job's state: done.json once finished (see safevar.sweep.jobs)
     DIR/summary.json, DIR/*.png       the agent's summary and figures (its write_outputs)
 """
 
@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
-from safevar.experiments import psi_runs
-from safevar.experiments.algorithms import LEGACY_SWEEP_ALGORITHM, Algorithm, JobSpec, Point, ReportData
-from safevar.experiments.psi_runs import SWEEP_FILE, load_trial, merge_point, psi_folder, trial_folder
+from safevar.runs import psi_runs
+from safevar.runs.algorithms import LEGACY_SWEEP_ALGORITHM, Algorithm, JobSpec, Point, ReportData
+from safevar.runs.psi_runs import SWEEP_FILE, load_trial, merge_point, psi_folder, trial_folder
 from safevar.io import read_json, write_json
 
 JOBS_DIR = ".jobs"  # a train run's job state files (done markers; the trials' files stay in the psi folders)
@@ -117,7 +117,7 @@ class DeepFamily:
         """Start the run ``args`` describe in ``args.out`` (``--psi``, ``--trials`` and the config flags), or with
         ``--resume`` continue the one there as it was configured; then print its summary. Every config is built
         (and so checked) before anything is written."""
-        from safevar.experiments import sweep
+        from safevar import sweep
 
         config_class = self.config_class()
         out: Path = args.out
@@ -178,7 +178,7 @@ class DeepFamily:
 
     def experiment_of(self, base: Any, psis: list[Any], trials: int) -> Any:
         """A train run as a one-experiment sweep (one point per psi)."""
-        from safevar.experiments import sweep
+        from safevar import sweep
 
         return sweep.Experiment(
             self.name, self.name, base.env, {}, {"trials": trials},

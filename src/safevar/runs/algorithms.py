@@ -5,7 +5,7 @@ one module-level ``ALGORITHM = Algorithm(...)``: its config class, how one job r
 summarise and draw, what a report reads from them, how a ``train`` run directory reads back and, for a deep agent,
 its checkpoint format and the module that evaluates it. The module is also its ``safevar train NAME`` command
 (``add_arguments``, ``run``). Everything else (the grid, job files, resume, retries, backends, progress,
-``summary.json``) is :mod:`safevar.experiments.sweep`'s, the same for every algorithm.
+``summary.json``) is :mod:`safevar.sweep`'s, the same for every algorithm.
 
 Every command dispatches on what a file records, never on which reader does not raise: ``train NAME`` and
 ``sweep`` on the name, ``report`` on the algorithm a run directory records (:func:`recorded_algorithm`),
@@ -40,11 +40,11 @@ class Entry(NamedTuple):
 
 # name -> its entry; `safevar train NAME`, sweep files' `algorithm = NAME`, run directories' records
 BUILTIN: dict[str, Entry] = {
-    "safe-ac": Entry("safevar.experiments.safe_ac_run", "tabular Safe Actor-Critic, one batch per psi"),
-    "safe-oc": Entry("safevar.experiments.safe_oc_run", "tabular Safe Option-Critic, one batch per psi"),
-    "safe-ppo": Entry("safevar.experiments.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
+    "safe-ac": Entry("safevar.runs.safe_ac_run", "tabular Safe Actor-Critic, one batch per psi"),
+    "safe-oc": Entry("safevar.runs.safe_oc_run", "tabular Safe Option-Critic, one batch per psi"),
+    "safe-ppo": Entry("safevar.runs.safe_ppo_run", "Safe PPO on a Box-action Gymnasium env"),
     "deep-safe-oc": Entry(
-        "safevar.experiments.deep_safe_oc_run",
+        "safevar.runs.deep_safe_oc_run",
         "deep Safe Option-Critic on a Gymnasium env (Box or Discrete actions)",
     ),
 }

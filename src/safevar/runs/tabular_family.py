@@ -5,7 +5,7 @@ syntax, how its test rollouts are drawn, its ``returns.npz`` arrays, its summary
 gives it the command (``add_arguments``, ``run``: one batch of trials per psi, in this process, into a staged run
 directory), a job (all the trials of one config in one compiled call, then the test rollouts), the run directory's
 ``config.json``, ``returns.npz``, ``summary.json`` and frontier figure, the reading back for ``safevar report``, and
-the :class:`~safevar.experiments.algorithms.Algorithm` for the registry.
+the :class:`~safevar.runs.algorithms.Algorithm` for the registry.
 
 Files in ``DIR/`` (every tabular agent):
 
@@ -14,7 +14,7 @@ Files in ``DIR/`` (every tabular agent):
   the test phase's ``test_visits [P, trials, S]`` (the agent's :attr:`TabularFamily.returns_arrays`).
 - ``summary.json``: ``{"algorithm", "env", "runs": [...]}``, one entry per psi (the agent's ``summarise``).
 - ``frontier.png``: the exact risk frontier with every trial's final policy as a point, per psi
-  (:mod:`safevar.experiments.frontier_report`, which also adds ``frontier_distance`` to each summary entry).
+  (:mod:`safevar.runs.frontier_report`, which also adds ``frontier_distance`` to each summary entry).
 - the agent's figures (its ``draw_figures``).
 - with a std budget (``std_budget``, :mod:`safevar.tabular.budget`) on any point: ``returns.npz`` also holds
   ``std_budget [P]`` (0: none), ``psi_trace`` and ``return_std_trace`` ``[P, trials, episodes]``; ``budget.png``
@@ -36,9 +36,9 @@ import numpy as np
 from safevar.analysis.metrics import last_window
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel
-from safevar.experiments.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
-from safevar.experiments.frontier_report import add_frontier
-from safevar.experiments.rundir import (
+from safevar.runs.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
+from safevar.runs.frontier_report import add_frontier
+from safevar.runs.rundir import (
     add_env_arguments,
     check_tabular,
     config_record,
@@ -149,7 +149,7 @@ class TabularFamily:
     ) -> dict:
         """Train every config (one job each, in this process), measure, and write the run directory (staged
         beside ``out`` and moved into place when finished); returns the summary."""
-        from safevar.experiments import sweep
+        from safevar import sweep
 
         env = env or self.agent.DEFAULT_ENV
         env_kwargs = env_kwargs or {}
@@ -215,7 +215,7 @@ class TabularFamily:
 
     def read_run(self, out: Path) -> tuple[str, list[Point]] | None:
         """The points of a ``train`` (or ``reproduce``) directory of this agent, for ``safevar report``; None when
-        ``out`` is not one (:func:`safevar.experiments.rundir.read_tabular_points`)."""
+        ``out`` is not one (:func:`safevar.runs.rundir.read_tabular_points`)."""
         return read_tabular_points(out, self.name, self.agent.Config, self.hooks.resample)
 
     def algorithm(self) -> Algorithm:
@@ -239,7 +239,7 @@ def report_data(point: Point) -> ReportData:
 
 def point_labels(points: list[Point]) -> list[tuple[str, str]] | None:
     """Labels and file-name slugs of points that differ in more than psi (None: psi alone tells them apart)."""
-    from safevar.experiments.sweep import slug
+    from safevar.sweep import slug
 
     if all(set(p.values) <= {"psi"} for p in points) and len({p.config.psi for p in points}) == len(points):
         return None
@@ -248,7 +248,7 @@ def point_labels(points: list[Point]) -> list[tuple[str, str]] | None:
 
 
 def check_with_budget(config: Any, env: str, env_kwargs: dict, options: dict) -> None:
-    """The sweep-time check: :func:`~safevar.experiments.rundir.check_tabular`, then a std budget that the map's
+    """The sweep-time check: :func:`~safevar.runs.rundir.check_tabular`, then a std budget that the map's
     exact frontier reaches (:func:`safevar.tabular.budget.check_feasible`)."""
     from safevar.envs import ENV_ID
 

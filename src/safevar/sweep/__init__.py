@@ -1,7 +1,11 @@
-"""``safevar sweep SWEEP.toml``: a grid over config fields, for any registered algorithm, on any backend.
+"""The sweep engine, and ``safevar sweep SWEEP.toml``: a grid over config fields, for any registered algorithm, on
+any backend. Every run of safevar goes through it (``safevar train`` runs its psi values as a one-experiment sweep
+in this process). Its parts: this module (sweep files, the grid, plans, resume, the command), :mod:`.jobs` (one
+job's files), :mod:`.backends` (in-process, the local pool, Ray), :mod:`.cluster` (Ray without a shared
+filesystem) and :mod:`.status` (``safevar status``).
 
 A sweep file (TOML) lists experiments; each names an algorithm, an environment, fixed config fields and a grid
-whose cartesian product is run (``README.md``, "Sweeps", has the format)::
+whose cartesian product is run (``docs/experiments.md`` has the format)::
 
     name = "example"
     [[experiment]]
@@ -18,7 +22,7 @@ whose cartesian product is run (``README.md``, "Sweeps", has the format)::
 Everything is checked before anything runs; a bad name, field or value is one line naming the file's line.
 
 ``DIR`` (``--out``) holds ``plan.json`` (every job), ``jobs/<experiment>/<point>/`` (each job's state files and
-result, see :mod:`safevar.experiments.jobs`), one folder per experiment with the algorithm's own files (its
+result, see :mod:`safevar.sweep.jobs`), one folder per experiment with the algorithm's own files (its
 ``summary.json`` and figures), ``summary.json`` (all experiments) and ``timings.json`` (wall-clock seconds per
 job; kept out of the summaries so that those depend only on the configs: they are the same bit for bit on every
 backend and number of workers).
@@ -44,10 +48,10 @@ from typing import Any
 
 from safevar import __version__
 from safevar.config import config_from_dict, config_to_dict
-from safevar.experiments import backends, cluster
-from safevar.experiments.algorithms import REGISTRY, Algorithm, JobSpec, Point, get
-from safevar.experiments.jobs import DONE, load_result
 from safevar.io import read_json, write_json
+from safevar.runs.algorithms import REGISTRY, Algorithm, JobSpec, Point, get
+from safevar.sweep import backends, cluster
+from safevar.sweep.jobs import DONE, load_result
 
 PLAN_FILE, SUMMARY_FILE, TIMINGS_FILE, JOBS_DIR = "plan.json", "summary.json", "timings.json", "jobs"
 EXPERIMENT_KEYS = {"name", "algorithm", "env", "env_kwargs", "config", "grid", "trials_per_job"}
@@ -316,14 +320,14 @@ def load(path: str | os.PathLike) -> Sweep:
 
 
 def shipped_names() -> list[str]:
-    folder = importlib.resources.files("safevar.experiments") / "sweeps"
+    folder = importlib.resources.files("safevar.paper") / "sweeps"
     return sorted(p.name for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
 def shipped_sweep(name: str) -> str | None:
     """The text of a sweep file shipped in the package (``example-safe-ac`` or ``example-safe-ac.toml``)."""
     name = name if name.endswith(".toml") else f"{name}.toml"
-    resource = importlib.resources.files("safevar.experiments") / "sweeps" / Path(name).name
+    resource = importlib.resources.files("safevar.paper") / "sweeps" / Path(name).name
     return resource.read_text(encoding="utf-8") if resource.is_file() else None
 
 
@@ -410,7 +414,7 @@ def execute_jobs(
     connect_timeout: float = backends.CONNECT_TIMEOUT,
 ) -> dict[str, dict[str, Any]]:
     """Run every job that has not finished; return the status of each job by id. ``context``: the Ray backend's
-    (:func:`safevar.experiments.cluster.prepare`)."""
+    (:func:`safevar.sweep.cluster.prepare`)."""
     statuses: dict[str, dict[str, Any]] = {}
     todo = []
     for job, state in jobs:
@@ -503,7 +507,7 @@ def run_sweep(
 
     Without ``resume`` the folder must be new or empty; with it, it must hold a plan of the same sweep, and only the
     jobs without ``done.json`` run. On Ray, ``storage`` is where the jobs keep their checkpoints (a place every node
-    reaches; :mod:`safevar.experiments.cluster`); the cluster is reached (``connect_timeout``) before anything is
+    reaches; :mod:`safevar.sweep.cluster`); the cluster is reached (``connect_timeout``) before anything is
     written.
     """
     if workers is not None and workers < 1:
@@ -564,13 +568,15 @@ def run_here(
     """Run one experiment for a ``train``/``reproduce`` command and write its run directory into ``out``.
 
     ``workers`` 1 runs the jobs in this process (with the algorithm's own progress bars); more use the local pool.
-    ``out`` is locked meanwhile (:func:`safevar.experiments.rundir.run_lock`: a second process is refused).
+    ``out`` is locked meanwhile (:func:`safevar.runs.rundir.run_lock`: a second process is refused).
     """
-    from safevar.experiments.rundir import run_lock
+    from safevar.runs.rundir import run_lock
 
     with run_lock(out):
         jobs = plan(experiment, out, workdir_of=workdir_of, state_root=state_root)
-        write_json(state_root / PLAN_FILE, _plan_record(Sweep(experiment.name, [experiment]), jobs, state_root))
+        write_json(
+            state_root / PLAN_FILE, _plan_record(Sweep(experiment.name, [experiment]), jobs, state_root)
+        )
         statuses = execute_jobs(jobs, workers=workers, progress=progress, in_process=workers == 1)
         for job, _ in jobs:
             status = statuses[job.id]
@@ -582,7 +588,9 @@ def run_here(
 # ------------------------------------------------------------------------------------------------------ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     shipped = ", ".join(name.removesuffix(".toml") for name in shipped_names())
-    parser.add_argument("sweep", metavar="SWEEP.toml", help=f"a sweep file, or the name of a shipped one ({shipped})")
+    parser.add_argument(
+        "sweep", metavar="SWEEP.toml", help=f"a sweep file, or the name of a shipped one ({shipped})"
+    )
     parser.add_argument("--out", type=Path, help="sweep directory (default: runs/<sweep name>)")
     parser.add_argument("--backend", choices=backends.BACKENDS, default="local",
                         help="local: a process pool on this machine (default); ray: Ray tasks")  # fmt: skip
@@ -621,7 +629,7 @@ def run(args: argparse.Namespace) -> int:
             for job, _ in plan(experiment, out):
                 print(job.id)
         return 0
-    from safevar.experiments.rundir import run_lock
+    from safevar.runs.rundir import run_lock
 
     try:
         with run_lock(out):  # a second sweep or --resume on the same folder is refused, not raced

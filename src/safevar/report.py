@@ -28,8 +28,8 @@ import numpy as np
 
 from safevar.analysis import stats
 from safevar.analysis.risk import cvar
-from safevar.experiments.algorithms import Point, ReportData, get, recorded_algorithm
 from safevar.io import atomic_open, save_figure
+from safevar.runs.algorithms import Point, ReportData, get, recorded_algorithm
 
 ALPHA = 0.05
 CVAR_ALPHA = 0.1  # stats.within_policy's default
@@ -63,7 +63,7 @@ class Section:
 def load_experiments(out: Path) -> list[Section]:
     """Every experiment in ``out`` with its points' report data: each experiment of a finished sweep, or the run
     of a ``safevar train`` directory, or the runs of a ``safevar reproduce all`` directory (its subfolders)."""
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     if (out / sweep.PLAN_FILE).is_file() and (out / "sweep.toml").is_file():
         return _sweep_sections(out)
@@ -84,7 +84,7 @@ def _subdirs(out: Path) -> list[Path]:
 
 
 def _sweep_sections(out: Path) -> list[Section]:
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     parsed = sweep.parse((out / "sweep.toml").read_text(encoding="utf-8"), str(out / "sweep.toml"))
     found = []
@@ -104,7 +104,7 @@ def _sweep_sections(out: Path) -> list[Section]:
 
 def _run_section(out: Path) -> Section | None:
     """The run of a ``train`` or ``reproduce`` directory, read by the algorithm it records having written it
-    (:func:`safevar.experiments.algorithms.recorded_algorithm`); None if it records none."""
+    (:func:`safevar.runs.algorithms.recorded_algorithm`); None if it records none."""
     name = recorded_algorithm(out)
     if name is None:
         return None

@@ -1,12 +1,12 @@
 """``safevar reproduce [fig1|oc|all]``: the paper's experiments with the paper's settings.
 
-Each target is data: a sweep file shipped in the package (``safevar/experiments/sweeps/reproduce-<target>.toml``,
+Each target is data: a sweep file shipped in the package (``safevar/paper/sweeps/reproduce-<target>.toml``,
 also runnable with ``safevar sweep reproduce-fig1``), run here in this process into a staged run directory.
 
 - ``fig1``: Safe Actor-Critic in Four Rooms, psi in {0, 0.05, 0.1}, 50 trials x 2000 episodes (Fig. 1).
 - ``oc``: Safe Option-Critic in Four Rooms (Figs. 2, 4 and 5).
 - ``fig3``: Safe PPO on MuJoCo (Fig. 3) at the paper's number of trials, with its statistics
-  (:mod:`safevar.experiments.fig3`; ``--scale full`` takes hours, ``--scale quick`` minutes; ``--resume``). It
+  (:mod:`safevar.paper.fig3`; ``--scale full`` takes hours, ``--scale quick`` minutes; ``--resume``). It
   starts only with an explicit ``--scale``: without one it says what the full scale trains and stops.
 - ``all`` (the default, and ``make reproduce``): ``fig1`` and ``oc``, in ``DIR/fig1`` and ``DIR/oc`` (not ``fig3``,
   which needs hours).
@@ -23,8 +23,8 @@ import argparse
 import shutil
 from pathlib import Path
 
-from safevar.experiments.rundir import check_destination, run_lock, staged_run
 from safevar.io import read_json, write_json
+from safevar.runs.rundir import check_destination, run_lock, staged_run
 
 CONFIG_FILE, MADE_BY = "config.json", "made_by"
 RUN_FILES = (CONFIG_FILE, "sweep.json", "plan.json")  # a folder holding one of these is a run directory
@@ -39,14 +39,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument("--out", help="output directory (default results/reproduce; results/fig3 for fig3)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    from safevar.experiments import fig3
+    from safevar.paper import fig3
 
     fig3.add_arguments(parser)
 
 
 def run_target(target: str, out: Path, progress: bool = True, overwrite: bool = False) -> dict:
     """Run the shipped sweep ``reproduce-<target>.toml`` (one experiment) into the run directory ``out``."""
-    from safevar.experiments import algorithms, sweep
+    from safevar import sweep
+    from safevar.runs import algorithms
 
     experiment = _experiment(target)
     with staged_run(out, overwrite) as stage:
@@ -75,7 +76,7 @@ def made_by(target: str) -> str:
 
 
 def _experiment(target: str):
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     name = f"reproduce-{target}.toml"
     (experiment,) = sweep.parse(sweep.shipped_sweep(name), name).experiments
@@ -139,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _fig3(args: argparse.Namespace, out: Path) -> int:
-    from safevar.experiments import fig3
+    from safevar.paper import fig3
 
     if args.redraw is not None:
         roots = (
@@ -168,7 +169,7 @@ def _fig3(args: argparse.Namespace, out: Path) -> int:
 
 def _fig3_size(scale: str) -> str:
     """What a fig3 scale trains, from its shipped sweep: ``95 trials x 1,000,000 steps``."""
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     name = f"reproduce-fig3-{scale}.toml"
     experiments = sweep.parse(sweep.shipped_sweep(name), name).experiments

@@ -1,7 +1,7 @@
 """``safevar train deep-safe-oc``: deep Safe Option-Critic trials for several psi, one job per (psi, batch of up to
-20 trials) on the local pool of :mod:`safevar.experiments.sweep`, then the summary and figures. This module is also
+20 trials) on the local pool of :mod:`safevar.sweep`, then the summary and figures. This module is also
 the algorithm's description of itself to the registry (:data:`FAMILY`, :data:`ALGORITHM`): the deep family
-(:mod:`safevar.experiments.deep_family`) does the rest.
+(:mod:`safevar.runs.deep_family`) does the rest.
 
 Layout of ``--out DIR`` (the deep family's, as Safe PPO's, plus the option-usage figure)::
 
@@ -38,10 +38,10 @@ from typing import Any
 import numpy as np
 
 from safevar.config import psi_text
-from safevar.experiments import deep_family, deep_oc_four_rooms
-from safevar.experiments.algorithms import JobSpec, Point, ReportData
-from safevar.experiments.deep_family import DeepFamily
-from safevar.experiments.psi_runs import psi_folder, read_table
+from safevar.runs import deep_family, deep_oc_four_rooms
+from safevar.runs.algorithms import JobSpec, Point, ReportData
+from safevar.runs.deep_family import DeepFamily
+from safevar.runs.psi_runs import psi_folder, read_table
 from safevar.io import save_figure
 
 NAME = "deep-safe-oc"

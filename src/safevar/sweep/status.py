@@ -7,9 +7,9 @@ import argparse
 import collections
 from pathlib import Path
 
-from safevar.experiments.cluster import NO_STORAGE_NOTE, RAY_FILE
-from safevar.experiments.jobs import state_of
 from safevar.io import read_json
+from safevar.sweep.cluster import NO_STORAGE_NOTE, RAY_FILE
+from safevar.sweep.jobs import state_of
 
 STATES = ("done", "running", "failed", "pending")
 
@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def job_states(out: Path) -> list[tuple[str, str, str]]:
     """``(job id, state, detail)`` of every job planned in ``out``."""
-    from safevar.experiments.sweep import PLAN_FILE
+    from safevar.sweep import PLAN_FILE
 
     plan_path = out / PLAN_FILE
     if not plan_path.is_file() and (out / ".jobs" / PLAN_FILE).is_file():

@@ -1,14 +1,14 @@
 """``safevar train safe-ppo``: Safe PPO trials for several psi, each psi's trials one batch (up to 20 a job) on the
-local pool of :mod:`safevar.experiments.sweep`, then the Fig. 3 summary. This module is also Safe PPO's description
+local pool of :mod:`safevar.sweep`, then the Fig. 3 summary. This module is also Safe PPO's description
 of itself to the registry (:data:`FAMILY`, :data:`ALGORITHM`): the deep family
-(:mod:`safevar.experiments.deep_family`) does the rest.
+(:mod:`safevar.runs.deep_family`) does the rest.
 
 Layout of ``--out DIR`` (the deep family's)::
 
     DIR/sweep.json                    the algorithm, the base config, the psi values and the number of trials
     DIR/psi-<psi>/trial-<k>/          one folder per (psi, trial); trial k uses seed + k for every psi
         config.json  metrics.csv  episodes.csv  checkpoint.pt  tensorboard/
-    DIR/.jobs/                        each job's state: done.json once finished (see safevar.experiments.jobs)
+    DIR/.jobs/                        each job's state: done.json once finished (see safevar.sweep.jobs)
     DIR/summary.json                  per psi: mean and across-trial std of the final score
     DIR/score.png  DIR/score_std.png  the paper's Fig. 3: score vs steps with +-1 std bands; averaged std per psi
     DIR/visitation.png                on safevar/FrozenPointMass-v0 only: test-rollout heat maps, one per psi
@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from safevar.experiments import deep_family, point_mass_visits
-from safevar.experiments.algorithms import JobSpec, Point
-from safevar.experiments.deep_family import DeepFamily
+from safevar.runs import deep_family, point_mass_visits
+from safevar.runs.algorithms import JobSpec, Point
+from safevar.runs.deep_family import DeepFamily
 from safevar.io import save_figure
 
 NAME = "safe-ppo"

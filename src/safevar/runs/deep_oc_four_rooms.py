@@ -4,10 +4,10 @@ Every observation of a Four Rooms env (one-hot vectors or pixels) is the image o
 (:func:`safevar.envs.four_rooms.observations_of_states`), so a trial's networks applied to the image of every state
 give its options as tables (:func:`safevar.deep.safe_oc.tabular_options`): ``pi(a|s, w)``, ``beta(s, w)`` and
 ``mu(w|s)``. On the option model (:mod:`safevar.tabular.option_model`) they are evaluated exactly and sampled as the
-tabular Safe OC's final options are (:mod:`safevar.experiments.safe_oc_run`):
+tabular Safe OC's final options are (:mod:`safevar.runs.safe_oc_run`):
 
 * the exact mean and std of the discounted return from the start distribution (:func:`safevar.exact.start_return`,
-  through :func:`safevar.experiments.rundir.exact_summary`), in the env's own reward units (the agent's
+  through :func:`safevar.runs.rundir.exact_summary`), in the env's own reward units (the agent's
   ``reward_scale`` is a training device and is not applied);
 * the exact frozen-visit fraction: the expected steps begun in frozen cells over the expected steps of an episode
   (:func:`safevar.tabular.safe_oc.cell_visits`); both exact figures are without the env's time limit;
@@ -18,7 +18,7 @@ tabular Safe OC's final options are (:mod:`safevar.experiments.safe_oc_run`):
 :mod:`.deep_safe_oc_run` does this for every trial of a job once the batch has trained, when :func:`four_rooms_env`
 recognises the job's env; it keeps the figures as job arrays (leading trials axis), puts them per point in
 ``summary.json`` (:func:`summary_fields`) and draws Fig. 2, Fig. 5 and the termination maps with the tabular
-agent's figure code (:func:`draw`, :func:`safevar.experiments.safe_oc_run.draw_option_maps`).
+agent's figure code (:func:`draw`, :func:`safevar.runs.safe_oc_run.draw_option_maps`).
 
 Which envs: any id whose unwrapped env is a :class:`~safevar.envs.FourRoomsEnv` (``safevar/FourRoomsOneHot-v0``,
 ``safevar/FourRoomsPixels-v0``, a user's own registration with another map or slip) and whose observations, as the
@@ -107,7 +107,7 @@ def options_of_checkpoint(ckpt: dict[str, Any], env: FourRooms) -> dict[str, np.
 def exact_figures(model: TabularModel, options: dict[str, np.ndarray], gamma: float) -> dict[str, float]:
     """The exact mean and std of the discounted start return and the exact frozen-visit fraction of one trial's
     options (tables of :func:`options_of`); NaN where the options may never reach the goal."""
-    from safevar.experiments.rundir import exact_summary
+    from safevar.runs.rundir import exact_summary
     from safevar.tabular import option_model
     from safevar.tabular.safe_oc import cell_visits
 
@@ -225,10 +225,10 @@ def report_fields(point: Any) -> tuple[np.ndarray | None, dict[str, np.ndarray]]
 
 def draw(out: Path, env_id: str, points: list[Any]) -> None:
     """fig2_visitation.png, fig5_trajectories.png and terminations_<psi>.png of points with maps, drawn by the
-    tabular Safe OC's :func:`~safevar.experiments.safe_oc_run.draw_option_maps` (labels and file names as its)."""
-    from safevar.experiments.rundir import psi_label, psi_slug
-    from safevar.experiments.safe_oc_run import OptionMaps, draw_option_maps
-    from safevar.experiments.tabular_family import point_labels
+    tabular Safe OC's :func:`~safevar.runs.safe_oc_run.draw_option_maps` (labels and file names as its)."""
+    from safevar.runs.rundir import psi_label, psi_slug
+    from safevar.runs.safe_oc_run import OptionMaps, draw_option_maps
+    from safevar.runs.tabular_family import point_labels
 
     env = four_rooms_env(env_id)
     if env is None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from safevar import exact
-from safevar.experiments.rundir import add_env_arguments, model_from_args
+from safevar.runs.rundir import add_env_arguments, model_from_args
 from safevar.io import save_figure, write_json
 
 

@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from safevar.experiments.psi_runs import psi_folder, trial_folder
 from safevar.io import read_json, save_figure, write_json
+from safevar.runs.psi_runs import psi_folder, trial_folder
 
 SCALES = ("full", "quick")
 EVAL_EPISODES = {"full": 100, "quick": 10}
@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ----------------------------------------------------------------------------------------------- reproduce
 def scale_of(out: Path) -> str | None:
     """The scale of the fig3 reproduction in ``out`` (from its plan), or None when ``out`` holds none."""
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     plan = out / sweep.PLAN_FILE
     if not plan.is_file():
@@ -88,7 +88,7 @@ def reproduce(
     out: Path, scale: str = "full", *, resume: bool = False, workers: int | None = None, progress: bool = True
 ) -> dict[str, Any]:
     """Train (or resume) the shipped fig3 sweep into ``out``, evaluate, export the small files and analyse."""
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     if scale not in SCALES:
         raise ValueError(f"--scale must be one of {', '.join(SCALES)}, got {scale!r}")
@@ -111,7 +111,7 @@ def export_finished(out: Path, *, progress: bool = True) -> dict[str, Any]:
     For committing results while a full run is still training: the evaluations are the ones :func:`reproduce`
     would make (same episodes and seed; it reuses them), and ``fig3_summary.json`` says which psi are in it.
     """
-    from safevar.experiments import sweep
+    from safevar import sweep
 
     plan = out / sweep.PLAN_FILE
     if not plan.is_file():
@@ -141,8 +141,8 @@ def export_finished(out: Path, *, progress: bool = True) -> dict[str, Any]:
 def _trial_dirs(out: Path, experiment: Any, finished_only: bool = False) -> list[tuple[float, int, Path]]:
     """(psi, trial, folder) of every trial of an experiment of a sweep, from its plan; with ``finished_only``,
     only the trials of the jobs that have finished."""
-    from safevar.experiments.jobs import DONE
-    from safevar.experiments.sweep import PLAN_FILE
+    from safevar.sweep import PLAN_FILE
+    from safevar.sweep.jobs import DONE
 
     rows = []
     for job in read_json(out / PLAN_FILE)["jobs"]:
@@ -203,7 +203,7 @@ def evaluate_trial(folder: Path, episodes: int) -> dict[str, Any]:
 def load_results(root: Path) -> dict[float, list[dict[str, Any]]]:
     """The per-trial files of one environment: ``{psi: [{"trial", "steps", "score", "final_score",
     "evaluation"}, ...]}``, trials in order."""
-    from safevar.experiments.psi_runs import load_trial
+    from safevar.runs.psi_runs import load_trial
 
     if not root.is_dir():
         raise NotADirectoryError(f"no results folder {root}")
@@ -303,7 +303,7 @@ def analyse(root: Path, out: Path, *, reps: int = 2000, env_id: str | None = Non
 def _draw(curves: dict, per_psi: list[dict[str, Any]], env_id: str, out: Path) -> None:
     import matplotlib.pyplot as plt
 
-    from safevar.experiments.deep_family import psi_colour, score_axes, std_axes
+    from safevar.runs.deep_family import psi_colour, score_axes, std_axes
 
     save_figure(score_axes(curves, env_id).figure, out / "score.png", dpi=100)
     save_figure(std_axes(per_psi, env_id).figure, out / "score_std.png", dpi=100)

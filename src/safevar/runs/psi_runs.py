@@ -1,5 +1,5 @@
 """The folders and files of runs with trials per psi, which the deep family
-(:mod:`safevar.experiments.deep_family`) and ``reproduce fig3`` share: the folder names (:func:`psi_folder`,
+(:mod:`safevar.runs.deep_family`) and ``reproduce fig3`` share: the folder names (:func:`psi_folder`,
 :func:`trial_folder`), the collecting of a finished run for ``safevar report`` (:func:`collect_run`, with the
 evaluation episodes of ``safevar evaluate``, :func:`with_evaluation`) and the reading of a trial folder
 (:func:`read_table`, :func:`load_trial`, :func:`merge_point`).
@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 
 from safevar.config import psi_text
-from safevar.experiments.algorithms import Point
-from safevar.experiments.evaluate_run import EVALUATION_FILE
+from safevar.runs.algorithms import Point
+from safevar.runs.evaluate_run import EVALUATION_FILE
 from safevar.io import read_json
 
 SWEEP_FILE = "sweep.json"
@@ -31,8 +31,8 @@ def collect_run(
 ) -> list[Point]:
     """The points of the finished run ``experiment`` in ``out`` (its job files), for ``safevar report``; a one-line
     ValueError naming the first unfinished job if any has not finished."""
-    from safevar.experiments import sweep
-    from safevar.experiments.jobs import DONE
+    from safevar import sweep
+    from safevar.sweep.jobs import DONE
 
     jobs = sweep.plan(experiment, out, workdir_of=workdir_of(out), state_root=out / jobs_dir)
     missing = [job.id for job, state in jobs if not (state / DONE).is_file()]

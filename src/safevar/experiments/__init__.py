@@ -1,1 +1,0 @@
-"""Experiment runners behind the ``safevar`` commands: one module per command."""
