@@ -27,12 +27,12 @@ from typing import Any
 import numpy as np
 
 from safevar.analysis import stats
-from safevar.analysis.risk import cvar
+from safevar.analysis.risk import CVAR_ALPHA, cvar
 from safevar.io import atomic_open, save_figure
 from safevar.runs.algorithms import Point, ReportData, get, recorded_algorithm
+from safevar.sweep.jobs import DONE
 
 ALPHA = 0.05
-CVAR_ALPHA = 0.1  # stats.within_policy's default
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,7 +90,7 @@ def _sweep_sections(out: Path) -> list[Section]:
     found = []
     for experiment in parsed.experiments:
         jobs = sweep.plan(experiment, out)
-        missing = [job.id for job, state in jobs if not (state / "done.json").is_file()]
+        missing = [job.id for job, state in jobs if not (state / DONE).is_file()]
         if missing:
             raise ValueError(
                 f"{out}: {len(missing)} jobs have not finished (first: {missing[0]}); see safevar status"

@@ -11,8 +11,10 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+CVAR_ALPHA = 0.1  # the tail every CVaR that safevar prints or writes averages: the worst 10% of the returns
 
-def cvar(returns: ArrayLike, alpha: float = 0.1) -> float:
+
+def cvar(returns: ArrayLike, alpha: float = CVAR_ALPHA) -> float:
     """Conditional value at risk at level ``alpha``: the mean of the worst ``alpha`` fraction of ``returns``.
 
     Convention: the exact expected shortfall of the empirical distribution, ``(1 / (alpha n)) * (sum of the k

@@ -1,7 +1,9 @@
 """Safe PPO: clipped PPO whose policy advantage is penalised by a direct estimate of the return variance.
 
-The algorithm reads top to bottom: config, networks, advantages, the training loop (rollout, critics, update),
-evaluation. ``train(Config(...)) -> Result`` trains one trial; ``train_batch([configs]) -> [Result]`` trains K trials
+The algorithm reads top to bottom: config (the PPO fields of :class:`safevar.deep.ppo.PPOConfig` plus the risk
+term's), networks, advantages, one rollout, the critics and advantages of a rollout, the losses and the update
+(:func:`safevar.deep.ppo.update`, PPO's epoch/minibatch loop, with this module's :func:`losses`), evaluation; the
+loop over iterations is the batch driver's (:func:`safevar.deep.batch.train_batch`). ``train(Config(...)) -> Result`` trains one trial; ``train_batch([configs]) -> [Result]`` trains K trials
 (configs differing only in ``psi`` and ``seed``) in one process, every network with a leading trial axis; a single
 trial is a batch of one, through the same code. The shared parts live beside it: batched networks and Adam
 (:mod:`.networks`), normalisers (:mod:`.normalise`), environments and their snapshots (:mod:`.envs`),

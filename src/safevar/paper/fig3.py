@@ -35,13 +35,13 @@ from typing import Any
 
 import numpy as np
 
+from safevar.analysis.risk import CVAR_ALPHA
 from safevar.io import read_json, save_figure, write_json
 from safevar.runs.psi_runs import psi_folder, trial_folder
 
 SCALES = ("full", "quick")
 EVAL_EPISODES = {"full": 100, "quick": 10}
 EVAL_SEED = 10_000
-CVAR_ALPHA = 0.1
 EVALUATION_FILE = "evaluation.json"
 SMALL_FILES = ("metrics.csv", "episodes.csv", EVALUATION_FILE, "config.json")
 RESULTS_DIR = "results"

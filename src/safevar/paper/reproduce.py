@@ -51,8 +51,8 @@ def run_target(target: str, out: Path, progress: bool = True, overwrite: bool = 
 
     experiment = _experiment(target)
     with staged_run(out, overwrite) as stage:
-        summary = sweep.run_here(experiment, stage, stage / ".jobs", progress=progress)
-        shutil.rmtree(stage / ".jobs")
+        summary = sweep.run_here(experiment, stage, stage / sweep.TRAIN_JOBS_DIR, progress=progress)
+        shutil.rmtree(stage / sweep.TRAIN_JOBS_DIR)
         record = read_json(stage / CONFIG_FILE)
         write_json(
             stage / CONFIG_FILE, {"algorithm": record.get("algorithm"), MADE_BY: made_by(target), **record}

@@ -36,9 +36,9 @@ from safevar.config import add_config_arguments, config_from_args, config_from_d
 from safevar.runs import psi_runs
 from safevar.runs.algorithms import LEGACY_SWEEP_ALGORITHM, Algorithm, JobSpec, Point, ReportData
 from safevar.runs.psi_runs import SWEEP_FILE, load_trial, merge_point, psi_folder, trial_folder
+from safevar.sweep import TRAIN_JOBS_DIR as JOBS_DIR  # the job state; the trials stay in the psi folders
 from safevar.io import read_json, write_json
 
-JOBS_DIR = ".jobs"  # a train run's job state files (done markers; the trials' files stay in the psi folders)
 TRIALS_PER_JOB = (
     20  # trials of one psi train in one process as one batch, up to 20 a job (the paper's 20 per psi)
 )

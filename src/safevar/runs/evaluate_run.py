@@ -26,7 +26,6 @@ import numpy as np
 from safevar.config import psi_text
 from safevar.io import write_json
 
-CVAR_ALPHA = 0.1
 EVALUATION_FILE = "evaluation.json"  # in the run directory; safevar report reads its returns
 
 
@@ -100,7 +99,7 @@ def evaluate_run(
     checkpoints on stderr when it is a terminal."""
     from tqdm.auto import tqdm
 
-    from safevar.analysis.risk import cvar, std_across_trials
+    from safevar.analysis.risk import CVAR_ALPHA, cvar, std_across_trials
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")

@@ -159,8 +159,8 @@ class TabularFamily:
             [(config_to_dict(c), {"psi": config_to_dict(c)["psi"]}) for c in configs],
         )  # fmt: skip
         with staged_run(out, overwrite) as stage:
-            summary = sweep.run_here(experiment, stage, stage / ".jobs", progress=progress)
-            shutil.rmtree(stage / ".jobs")
+            summary = sweep.run_here(experiment, stage, stage / sweep.TRAIN_JOBS_DIR, progress=progress)
+            shutil.rmtree(stage / sweep.TRAIN_JOBS_DIR)
         return summary
 
     # ------------------------------------------------------------------------------------------- one job

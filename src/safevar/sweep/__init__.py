@@ -54,6 +54,7 @@ from safevar.sweep import backends, cluster
 from safevar.sweep.jobs import DONE, load_result
 
 PLAN_FILE, SUMMARY_FILE, TIMINGS_FILE, JOBS_DIR = "plan.json", "summary.json", "timings.json", "jobs"
+TRAIN_JOBS_DIR = ".jobs"  # the job state of a `train` or `reproduce` run directory (a sweep's is JOBS_DIR)
 EXPERIMENT_KEYS = {"name", "algorithm", "env", "env_kwargs", "config", "grid", "trials_per_job"}
 TOP_KEYS = {"name", "experiment"}
 

@@ -20,11 +20,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def job_states(out: Path) -> list[tuple[str, str, str]]:
     """``(job id, state, detail)`` of every job planned in ``out``."""
-    from safevar.sweep import PLAN_FILE
+    from safevar.sweep import PLAN_FILE, TRAIN_JOBS_DIR
 
     plan_path = out / PLAN_FILE
-    if not plan_path.is_file() and (out / ".jobs" / PLAN_FILE).is_file():
-        plan_path = out / ".jobs" / PLAN_FILE
+    if not plan_path.is_file() and (out / TRAIN_JOBS_DIR / PLAN_FILE).is_file():
+        plan_path = out / TRAIN_JOBS_DIR / PLAN_FILE
     if not plan_path.is_file():
         raise FileNotFoundError(f"no {PLAN_FILE} in {out}: not a sweep directory")
     plan = read_json(plan_path)
