@@ -229,3 +229,25 @@ def test_tradeoff_joins_points_along_psi_one_line_per_other_value():
     assert len(single) == 1 and [p.values["psi"] for p in single[0][1]] == [0.0, 0.1, 0.2]
     mvpi = tradeoff_lines([Point(i, None, {"mv_lambda": m}, []) for i, m in enumerate((1.0, 0.1))])
     assert [p.values["mv_lambda"] for p in mvpi[0][1]] == [0.1, 1.0]
+
+
+def test_the_baseline_is_where_every_risk_knob_of_the_algorithm_is_zero():
+    """report compares a point with the one whose risk knobs (psi; Safe PPO's MVPI adds mv_lambda) are all 0 and
+    whose other grid values are the same: an MVPI grid over mv_lambda finds its plain-PPO point."""
+    import types
+
+    from safevar.report import _baseline, _knobs_zero
+    from safevar.runs.algorithms import Point, get
+
+    knobs = get("safe-ppo").risk_knobs
+    assert knobs == ("psi", "mv_lambda") and get("safe-ac").risk_knobs == ("psi",)
+
+    def point(i: int, **values: float) -> tuple:
+        config = types.SimpleNamespace(psi=values.get("psi", 0.0), mv_lambda=values.get("mv_lambda", 0.0))
+        return Point(i, config, values, []), f"data{i}"
+
+    points = [point(0, mv_lambda=0.0, lr=1.0), point(1, mv_lambda=0.5, lr=1.0), point(2, mv_lambda=0.0, lr=2.0)]
+    assert _baseline(points, points[1][0].values, knobs)[0].index == 0
+    assert not _knobs_zero(points[1][0].config, knobs) and _knobs_zero(points[2][0].config, knobs)
+    # with psi as the only knob (the old rule) the MVPI point would have been taken for a baseline
+    assert _knobs_zero(points[1][0].config, ("psi",))

@@ -123,17 +123,23 @@ def label(values: dict[str, Any]) -> str:
     return ", ".join(f"{k} = {text(v)}" for k, v in values.items()) or "run"
 
 
-def _baseline(points: list, values: dict[str, Any]) -> Any:
-    """The point with psi = 0 and the same other grid values."""
+def _baseline(points: list, values: dict[str, Any], knobs: tuple[str, ...] = ("psi",)) -> Any:
+    """The point with every risk knob at 0 (the algorithm's :attr:`Algorithm.risk_knobs`: psi, or MVPI's
+    mv_lambda) and the same other grid values."""
     for point, data in points:
-        others = {k: v for k, v in point.values.items() if k != "psi"}
-        if others == {k: v for k, v in values.items() if k != "psi"} and _psi_zero(point.config.psi):
+        others = {k: v for k, v in point.values.items() if k not in knobs}
+        if others == {k: v for k, v in values.items() if k not in knobs} and _knobs_zero(point.config, knobs):
             return point, data
     return None
 
 
-def _psi_zero(psi: Any) -> bool:
-    return all(p == 0 for p in psi) if isinstance(psi, list | tuple) else psi == 0
+def _zero(value: Any) -> bool:
+    return all(v == 0 for v in value) if isinstance(value, list | tuple) else value == 0
+
+
+def _knobs_zero(config: Any, knobs: tuple[str, ...]) -> bool:
+    """Whether every risk knob of ``config`` is 0 (a knob the config lacks counts as 0)."""
+    return all(_zero(getattr(config, knob, 0)) for knob in knobs)
 
 
 ONE_TRIAL = "n/a (one trial)"
@@ -234,16 +240,19 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS, mv_lambda:
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
         sentences = []
+        knobs = get(section.algorithm).risk_knobs
         for point, data in points:
-            if _psi_zero(point.config.psi):
+            if _knobs_zero(point.config, knobs):
                 continue
-            base = _baseline(points, point.values)
+            base = _baseline(points, point.values, knobs)
             if base is None:
                 continue
             sentence, _ = comparison(base[1], data, label(point.values), reps)
             sentences.append(f"- {sentence}")
         if sentences:
-            lines += ["Against psi = 0 with the same other values:", "", *sentences, ""]
+            turned = [k for k in knobs if any(not _zero(getattr(p.config, k, 0)) for p, _ in points)]
+            lines += [f"Against {' and '.join(f'{k} = 0' for k in turned)} with the same other values:", "",
+                      *sentences, ""]  # fmt: skip
         stem = f"{number:02d}-{section.name}"
         _draw(points, estimates, section, figures, stem, reps)
         lines += [f"![intervals](report/{stem}-intervals.png)", f"![curves](report/{stem}-curves.png)",

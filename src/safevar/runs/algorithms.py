@@ -149,6 +149,9 @@ class Algorithm:
     - ``default_env``: the environment of an experiment that names none.
     - ``trials_per_job``: None batches all of a point's trials in one job; k splits them into jobs of k trials
       (``options["trials"]`` of them in all).
+    - ``risk_knobs``: the config fields that set how much risk counts (psi; Safe PPO's MVPI objective adds
+      mv_lambda): ``safevar report`` compares each point with the point where all of them are 0 and every other grid
+      value is the same.
     - ``checkpoint_format`` and ``agent``: for ``safevar evaluate``, the format tag of the agent's checkpoints and
       the module with ``load_checkpoint(path)`` and ``evaluate(ckpt, episodes, seed=, deterministic=)``.
     """
@@ -164,6 +167,7 @@ class Algorithm:
     default_env: str = ""  # the env of an experiment that names none (Safe PPO's env is a config field)
     read_run: Callable[[Path], tuple[str, list[Point]] | None] | None = None
     checkpoint_format: str | None = None  # the "format" tag of the agent's checkpoints (deep agents)
+    risk_knobs: tuple[str, ...] = ("psi",)  # the config fields whose value 0 is the risk-neutral baseline
     agent: str | None = None  # the module that loads (load_checkpoint) and evaluates (evaluate) them
 
 

@@ -33,11 +33,11 @@ from typing import Any
 import numpy as np
 
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.io import read_json, write_json
 from safevar.runs import psi_runs
 from safevar.runs.algorithms import LEGACY_SWEEP_ALGORITHM, Algorithm, JobSpec, Point, ReportData
 from safevar.runs.psi_runs import SWEEP_FILE, load_trial, merge_point, psi_folder, trial_folder
 from safevar.sweep import TRAIN_JOBS_DIR as JOBS_DIR  # the job state; the trials stay in the psi folders
-from safevar.io import read_json, write_json
 
 TRIALS_PER_JOB = (
     20  # trials of one psi train in one process as one batch, up to 20 a job (the paper's 20 per psi)
@@ -62,7 +62,8 @@ class DeepFamily:
       score and final score (option usage, test rollouts, ...).
     - ``write_outputs``, ``report``, ``print_summary``: the summary and figures of a point list, what
       ``safevar report`` reads from a point, the table a train command prints.
-    - ``options``: the experiment options of its sweeps, with their defaults.
+    - ``options``: the experiment options of its sweeps, with their defaults; ``risk_knobs``: the config fields
+      whose 0 is the risk-neutral baseline of ``safevar report``'s comparisons.
     """
 
     name: str
@@ -78,6 +79,7 @@ class DeepFamily:
     distinct: Callable[[Any], Hashable] = _identity
     options: dict[str, Any] = dataclasses.field(default_factory=lambda: {"trials": 1})
     trials_per_job: int = TRIALS_PER_JOB
+    risk_knobs: tuple[str, ...] = ("psi",)
 
     # ------------------------------------------------------------------------------------------ the agent
     def module(self) -> Any:
@@ -249,7 +251,7 @@ class DeepFamily:
             name=self.name, config_class=self.config_class, run_job=self.run_job,
             write_outputs=self.write_outputs, report=self.report, options=dict(self.options), check=self.check,
             trials_per_job=self.trials_per_job, read_run=self.read_run,
-            checkpoint_format=self.checkpoint_format, agent=self.agent,
+            checkpoint_format=self.checkpoint_format, agent=self.agent, risk_knobs=self.risk_knobs,
         )  # fmt: skip
 
 

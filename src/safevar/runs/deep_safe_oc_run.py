@@ -38,11 +38,11 @@ from typing import Any
 import numpy as np
 
 from safevar.config import psi_text
+from safevar.io import save_figure
 from safevar.runs import deep_family, deep_oc_four_rooms
 from safevar.runs.algorithms import JobSpec, Point, ReportData
 from safevar.runs.deep_family import DeepFamily
 from safevar.runs.psi_runs import psi_folder, read_table
-from safevar.io import save_figure
 
 NAME = "deep-safe-oc"
 

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from safevar import exact
-from safevar.runs.rundir import add_env_arguments, model_from_args
 from safevar.io import save_figure, write_json
+from safevar.runs.rundir import add_env_arguments, model_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

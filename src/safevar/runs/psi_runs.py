@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from safevar.config import psi_text
+from safevar.io import read_json
 from safevar.runs.algorithms import Point
 from safevar.runs.evaluate_run import EVALUATION_FILE
-from safevar.io import read_json
 
 SWEEP_FILE = "sweep.json"
 

@@ -23,9 +23,9 @@ import numpy as np
 
 from safevar.analysis.metrics import window_mean
 from safevar.envs.model import TabularModel
+from safevar.io import save_figure
 from safevar.runs.rundir import exact_summary, learning_summary, psi_label, psi_slug
 from safevar.runs.tabular_family import TabularFamily
-from safevar.io import save_figure
 from safevar.tabular import safe_ac
 from safevar.tabular.budget import budget_summary
 from safevar.tabular.rollouts import Rollouts, sample_rollouts
@@ -79,7 +79,10 @@ def summarise(result: safe_ac.Result, rollouts) -> dict:
         "mean_episode_length_last100": window_mean(result.episode_lengths),
         # with a std budget: the share of trials that meet it, each trial's final psi (safevar.tabular.budget)
         **budget_summary(
-            config, exact["exact_start_return_std_per_trial"], result.psi_trace[:, -1], result.return_std_trace[:, -1]
+            config,
+            exact["exact_start_return_std_per_trial"],
+            result.psi_trace[:, -1],
+            result.return_std_trace[:, -1],
         ),
     }
 

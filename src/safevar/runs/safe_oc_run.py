@@ -31,9 +31,9 @@ import numpy as np
 from safevar.analysis.metrics import window_mean
 from safevar.config import config_to_dict, psi_text
 from safevar.envs.model import TabularModel
+from safevar.io import save_figure
 from safevar.runs.rundir import exact_summary, learning_summary, psi_label, psi_slug
 from safevar.runs.tabular_family import TabularFamily
-from safevar.io import save_figure
 from safevar.tabular import option_model, safe_oc
 from safevar.tabular.budget import budget_summary
 from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
@@ -111,7 +111,10 @@ def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
         "mean_episode_length_last100": window_mean(result.episode_lengths),
         # with a std budget: the share of trials that meet it, each trial's final psi (safevar.tabular.budget)
         **budget_summary(
-            config, exact["exact_start_return_std_per_trial"], result.psi_final, result.return_std_trace[:, -1]
+            config,
+            exact["exact_start_return_std_per_trial"],
+            result.psi_final,
+            result.return_std_trace[:, -1],
         ),
         "mean_abs_td_last100": window_mean(result.abs_td_errors),
     }

@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from safevar.io import save_figure
 from safevar.runs import deep_family, point_mass_visits
 from safevar.runs.algorithms import JobSpec, Point
 from safevar.runs.deep_family import DeepFamily
-from safevar.io import save_figure
 
 NAME = "safe-ppo"
 
@@ -109,6 +109,7 @@ FAMILY = DeepFamily(
     # test_episodes: fresh test episodes of each trial's final policy (safevar evaluate's), kept as the job's
     # test_returns for the report's risk table; FrozenPointMass always draws its 100 (with the heat maps)
     options={"trials": 1, "test_episodes": 0},
+    risk_knobs=("psi", "mv_lambda"),  # MVPI's risk weight: mv_lambda 0 is plain PPO
 )
 ALGORITHM = FAMILY.algorithm()
 add_arguments, run = FAMILY.add_arguments, FAMILY.run  # the train command

@@ -36,6 +36,7 @@ import numpy as np
 from safevar.analysis.metrics import last_window
 from safevar.config import add_config_arguments, config_from_args, config_to_dict
 from safevar.envs.model import TabularModel
+from safevar.io import save_figure, write_json, write_npz
 from safevar.runs.algorithms import Algorithm, JobSpec, Point, ReportData, pack, unpack
 from safevar.runs.frontier_report import add_frontier
 from safevar.runs.rundir import (
@@ -49,7 +50,6 @@ from safevar.runs.rundir import (
     remember_model,
     staged_run,
 )
-from safevar.io import save_figure, write_json, write_npz
 from safevar.tabular import budget
 from safevar.tabular.presets import PRESETS, preset_overrides
 from safevar.tabular.rollouts import Rollouts
