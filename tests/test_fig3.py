@@ -144,3 +144,48 @@ def test_finished_exports_only_the_batches_that_are_done(tmp_path, capsys, monke
     capsys.readouterr()
     assert main(["reproduce", "fig3", "--finished", "--out", str(tmp_path / "none")]) == 2
     assert "no fig3 reproduction" in capsys.readouterr().err
+
+
+def test_finished_reads_a_variants_own_sweep_file(tmp_path, monkeypatch):
+    """A fig3 variant (the 4M-step sweep, `reproduce-fig3-4m`) is exported from the sweep file it ran with, at the
+    full protocol's 100 evaluation episodes."""
+    pytest.importorskip("scipy")
+    from safevar import sweep
+
+    out = tmp_path / "fig3-4m"
+    source = (
+        'name = "reproduce-fig3-4m"\n[[experiment]]\nname = "halfcheetah"\nalgorithm = "safe-ppo"\n'
+        'env = "HalfCheetah-v5"\ntrials = 2\ntrials_per_job = 1\n[experiment.config]\ntotal_steps = 4_000_000\n'
+        "reward_scale = 0.01\nnorm_reward = false\n[experiment.grid]\npsi = [0.0, 0.15]\n"
+    )
+    out.mkdir()
+    (out / "sweep.toml").write_text(source)
+    jobs = []
+    for psi in (0.0, 0.15):
+        for k in (0, 1):
+            state = f"jobs/halfcheetah/psi{psi:g}/trial-{k}"
+            jobs.append({"experiment": "halfcheetah", "trials": [k], "config": {"psi": psi},
+                         "workdir": f"jobs/halfcheetah/psi{psi:g}", "state": state})  # fmt: skip
+            write_trial(out / f"jobs/halfcheetah/psi{psi:g}/trial-{k}", np.arange(1, 4) * 1000,
+                        np.linspace(0, 1000 + 90 * k, 3), np.full(100, 1000.0 + k), None)  # fmt: skip
+            if k == 0:
+                (out / state).mkdir(parents=True, exist_ok=True)
+                (out / state / "done.json").write_text("{}")
+    (out / sweep.PLAN_FILE).write_text(json.dumps({"sweep": "reproduce-fig3-4m", "jobs": jobs}))
+    episodes = []
+
+    def fake_evaluation(folder, n):
+        episodes.append(n)
+        returns = np.linspace(900.0, 1100.0, n)
+        return {
+            "env_id": "HalfCheetah-v5",
+            "episodes": n,
+            "mean": float(returns.mean()),
+            "returns": returns.tolist(),
+        }
+
+    monkeypatch.setattr(fig3, "evaluate_trial", fake_evaluation)
+    assert main(["reproduce", "fig3", "--finished", "--out", str(out), "--quiet"]) == 0
+    assert episodes == [100, 100]  # the two finished jobs' trials, at the full protocol's episodes
+    summary = json.loads((out / "fig3_summary.json").read_text())
+    assert summary["finished_psi"] == {"halfcheetah": [0.0, 0.15]} and summary["scale"] == "full"

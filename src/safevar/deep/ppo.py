@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Collection, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -148,7 +148,9 @@ def update(
     freeze) until the next iteration. ``untracked`` names losses that are not reported.
     """
     k_trials, size = data[0].shape[:2]
-    trials = torch.arange(k_trials)[:, None]
+    # each tensor's rows of all trials, [K * size, ...]: one gather per epoch (below) instead of one per minibatch
+    rows_of = [x.reshape(k_trials * size, *x.shape[2:]) for x in data]
+    first_row = torch.arange(k_trials)[:, None] * size
     active = np.ones(k_trials, bool)
     last: dict[str, torch.Tensor] = {}
     clip_sum, minibatches = torch.zeros(k_trials), torch.zeros(k_trials)
@@ -158,9 +160,8 @@ def update(
         order = torch.from_numpy(np.stack([
             rng.permutation(size) if on else np.arange(size) for rng, on in zip(rngs, active, strict=True)
         ]))  # fmt: skip
-        for start in range(0, size, config.minibatch_size):
-            mb = order[:, start : start + config.minibatch_size]
-            out = losses(tuple(x[trials, mb] for x in data))
+        for mb in shuffled_minibatches(rows_of, order + first_row, config.minibatch_size):
+            out = losses(mb)
             for buffer in buffers:
                 buffer.zero_grad()
             out["total"].sum().backward()
@@ -169,12 +170,14 @@ def update(
                 clip_grad_norm_per_trial(grad, config.max_grad_norm)
             optimizer.step(grads, lrs, active)
             with torch.no_grad():
+                tracked = {name: value.detach() for name, value in out.items() if name not in skip}
+                if active.all():  # torch.where with an all-true mask would return these same numbers
+                    last = tracked
+                    clip_sum += out["clip_fraction"].detach()
+                    minibatches += 1.0
+                    continue
                 now = torch.from_numpy(active)
-                last = {
-                    name: torch.where(now, value.detach(), last[name]) if name in last else value.detach()
-                    for name, value in out.items()
-                    if name not in skip
-                }
+                last = {name: torch.where(now, value, last[name]) for name, value in tracked.items()}
                 clip_sum += torch.where(now, out["clip_fraction"].detach(), 0.0)
                 minibatches += now.float()
         if config.target_kl:
@@ -184,6 +187,30 @@ def update(
     stats = {name: value.numpy().astype(np.float64) for name, value in last.items()}
     stats["clip_fraction"] = (clip_sum / minibatches.clamp(min=1)).numpy().astype(np.float64)
     return stats
+
+
+def shuffled_minibatches(
+    rows_of: Sequence[torch.Tensor], rows: torch.Tensor, minibatch_size: int
+) -> Iterator[tuple[torch.Tensor, ...]]:
+    """The minibatches of one epoch, ``[K, minibatch_size, ...]`` each (the last one shorter if need be): minibatch
+    j holds ``x[k, order[k, j * minibatch_size + i]]`` of every tensor x, trial k and row i, given ``rows_of`` (each
+    x as ``[K * size, ...]``) and ``rows = order + k * size`` (``[K, size]``).
+
+    One ``index_select`` per tensor gathers the epoch minibatch-major (``[minibatch, trial, row]``), so each
+    minibatch is a contiguous view with the values, shape and strides of the minibatch gathered on its own
+    (``x[trials, order[:, start : end]]``): the same kernels see the same numbers, for fewer, larger copies.
+    """
+    k_trials, size = rows.shape
+    full, rest = divmod(size, minibatch_size)
+    for count, length, start in ((full, minibatch_size, 0), (1 if rest else 0, rest, full * minibatch_size)):
+        if not count:
+            continue
+        block = rows[:, start : start + count * length].reshape(k_trials, count, length).transpose(0, 1)
+        picked = [
+            x.index_select(0, block.reshape(-1)).view(count, k_trials, length, *x.shape[1:]) for x in rows_of
+        ]
+        for j in range(count):
+            yield tuple(x[j] for x in picked)
 
 
 def clipped_surrogate(log_ratio: torch.Tensor, advantages: torch.Tensor, config: Any) -> torch.Tensor:

@@ -118,9 +118,15 @@ def export_finished(out: Path, *, progress: bool = True) -> dict[str, Any]:
         raise FileNotFoundError(f"--finished: {out} holds no fig3 reproduction (no {sweep.PLAN_FILE})")
     name = str(read_json(plan)["sweep"])
     scale = name.removeprefix("reproduce-fig3-")
-    if scale not in SCALES:
+    own = (
+        out / "sweep.toml"
+    )  # a variant of the shipped files (benchmarks/results/fig3-4m/fig3-4m.toml) ran its own
+    if scale not in SCALES and not (name.startswith("reproduce-fig3-") and own.is_file()):
         raise ValueError(f"--finished: {out} holds the sweep {name!r}, not a fig3 reproduction")
-    spec = sweep.parse(sweep.shipped_sweep(name + ".toml"), name + ".toml")
+    if scale in SCALES:
+        spec = sweep.parse(sweep.shipped_sweep(name + ".toml"), name + ".toml")
+    else:  # the full protocol's evaluation (100 episodes per trial) for the variant's own sweep file
+        spec, scale = sweep.parse(own.read_text(encoding="utf-8"), str(own)), "full"
     summaries, finished = {}, {}
     for experiment in spec.experiments:
         trials = _trial_dirs(out, experiment, finished_only=True)
