@@ -246,7 +246,11 @@ def test_the_baseline_is_where_every_risk_knob_of_the_algorithm_is_zero():
         config = types.SimpleNamespace(psi=values.get("psi", 0.0), mv_lambda=values.get("mv_lambda", 0.0))
         return Point(i, config, values, []), f"data{i}"
 
-    points = [point(0, mv_lambda=0.0, lr=1.0), point(1, mv_lambda=0.5, lr=1.0), point(2, mv_lambda=0.0, lr=2.0)]
+    points = [
+        point(0, mv_lambda=0.0, lr=1.0),
+        point(1, mv_lambda=0.5, lr=1.0),
+        point(2, mv_lambda=0.0, lr=2.0),
+    ]
     assert _baseline(points, points[1][0].values, knobs)[0].index == 0
     assert not _knobs_zero(points[1][0].config, knobs) and _knobs_zero(points[2][0].config, knobs)
     # with psi as the only knob (the old rule) the MVPI point would have been taken for a baseline
