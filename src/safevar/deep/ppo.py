@@ -24,6 +24,18 @@ import torch
 from safevar.config import arg, check
 from safevar.deep.networks import clip_grad_norm_per_trial
 
+# The first columns of every PPO-trained agent's metrics.csv, in order; each agent appends its own.
+METRICS_HEAD = (
+    "iteration",
+    "global_step",
+    "episodic_return",  # mean raw return of the episodes that ended in this iteration (NaN if none)
+    "score",  # mean raw return of the last SCORE_WINDOW training episodes
+    "episodes",
+    "policy_loss",
+    "value_loss",
+    "variance_loss",
+)
+
 
 # ----------------------------------------------------------------------------------------------------- config
 @dataclasses.dataclass(frozen=True)

@@ -104,7 +104,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -241,14 +241,7 @@ class Config(ppo.PPOConfig):
 def metric_names(options: int) -> tuple[str, ...]:
     """The columns of ``metrics.csv`` for ``options`` options."""
     return (
-        "iteration",
-        "global_step",
-        "episodic_return",  # mean raw return of the episodes that ended in this iteration (NaN if none)
-        "score",  # mean raw return of the last SCORE_WINDOW training episodes
-        "episodes",
-        "policy_loss",
-        "value_loss",
-        "variance_loss",
+        *ppo.METRICS_HEAD,
         "termination_loss",
         "option_policy_loss",
         "entropy",  # of the running option's intra-option policy
@@ -562,40 +555,24 @@ def option_targets(
 
 
 # --------------------------------------------------------------------------------------------------- training
-def train(
-    config: Config,
-    *,
-    run_dir: str | Path | None = None,
-    resume: bool = False,
-    progress: bool | Callable[[int], None] = False,
-    max_iterations: int | None = None,
-) -> Result:
-    """Train one trial (a batch of one); with ``run_dir``, write its folder. Arguments as Safe PPO's ``train``."""
-    run_dirs = None if run_dir is None else [run_dir]
-    return train_batch(
-        [config], run_dirs=run_dirs, resume=resume, progress=progress, max_iterations=max_iterations
-    )[0]
+def train(config: Config, *, run_dir: str | Path | None = None, **options: Any) -> Result:
+    """Train one trial (a batch of one); with ``run_dir``, write its folder. ``options`` as :func:`train_batch`'s
+    (the same as Safe PPO's ``train``)."""
+    return train_batch([config], run_dirs=None if run_dir is None else [run_dir], **options)[0]
 
 
-def train_batch(
-    configs: Sequence[Config],
-    *,
-    run_dirs: Sequence[str | Path] | None = None,
-    resume: bool = False,
-    progress: bool | Callable[[int], None] = False,
-    max_iterations: int | None = None,
-) -> list[Result]:
+def train_batch(configs: Sequence[Config], **options: Any) -> list[Result]:
     """Train K trials at once in this process; ``configs`` may differ only in ``psi`` and ``seed``.
 
     Trial k writes ``run_dirs[k]`` (config.json, metrics.csv, episodes.csv, tensorboard/, checkpoint.pt) and its
-    numbers equal those of ``train(configs[k])``. ``resume`` continues every trial from its checkpoint (lagging
-    trials are first brought up to the others, :func:`safevar.deep.batch.catch_up`); ``max_iterations`` stops after
-    that many iterations in this call, as if killed after the last checkpoint. The batch's driver (run folders,
-    checkpoints and resume, the environment snapshots) is :func:`safevar.deep.batch.train_batch`.
+    numbers equal those of ``train(configs[k])``. ``options``: ``run_dirs`` (None keeps everything in memory),
+    ``resume`` (continue every trial from its checkpoint; lagging trials are first brought up to the others,
+    :func:`safevar.deep.batch.catch_up`), ``progress`` (True for a bar, or a callable that gets each iteration's new
+    steps), ``max_iterations`` (stop after that many iterations in this call, as if killed after the last
+    checkpoint). The batch's driver (run folders, checkpoints and resume, the environment snapshots) is
+    :func:`safevar.deep.batch.train_batch`.
     """
-    return batch.train_batch(
-        _Group, configs, run_dirs=run_dirs, resume=resume, progress=progress, max_iterations=max_iterations
-    )
+    return batch.train_batch(_Group, configs, **options)
 
 
 class _Trials(batch.Trials):

@@ -231,14 +231,7 @@ def preset(name: str, **changes: Any) -> Config:
 
 
 METRICS = (
-    "iteration",
-    "global_step",
-    "episodic_return",  # mean raw return of the episodes that ended in this iteration (NaN if none)
-    "score",  # mean raw return of the last SCORE_WINDOW training episodes
-    "episodes",
-    "policy_loss",
-    "value_loss",
-    "variance_loss",
+    *ppo.METRICS_HEAD,
     "entropy",
     "approx_kl",
     "clip_fraction",
