@@ -6,10 +6,11 @@ import types
 
 import numpy as np
 import pytest
-import torch
 
-from safevar.deep import ppo
-from safevar.deep.networks import BatchedAdam, ParameterBuffer, clip_grad_norm_per_trial, mlp
+torch = pytest.importorskip("torch")  # the deep extra
+
+from safevar.deep import ppo  # noqa: E402 - after the importorskip
+from safevar.deep.networks import BatchedAdam, ParameterBuffer, clip_grad_norm_per_trial, mlp  # noqa: E402
 
 
 def test_shuffled_minibatches_equal_the_minibatches_gathered_one_by_one():
