@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from safevar.io import read_json
 
 
 class Entry(NamedTuple):
@@ -192,10 +193,7 @@ def recorded_algorithm(out: Path) -> str | None:
         path = out / name
         if not path.is_file():
             continue
-        try:
-            record = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            raise ValueError(f"{path} is not a readable JSON file") from None
+        record = read_json(path)  # a corrupt record is read_json's one-line ValueError
         found = record.get("algorithm") if isinstance(record, dict) else None
         if found is None and name == "sweep.json" and isinstance(record, dict) and "psi" in record:
             found = LEGACY_SWEEP_ALGORITHM
