@@ -38,37 +38,14 @@ from numba import njit
 
 from safevar import exact
 from safevar.envs.model import TabularModel
+from safevar.maths import budget as budget_maths
 
-# The moments' row: the running mean and second moment of the discounted episode returns and o_n, their weight.
-MEAN, SECOND, WEIGHT = 0, 1, 2
-MOMENTS = 3
-
-
-@njit(cache=True)
-def running_std(moments, ret, rate):
-    """One episode's discounted return ``ret`` into the running moments ``moments`` ``[3]`` (in place); returns the
-    running std ``sqrt(max(m2 - m1^2, 0))``."""
-    weight = moments[WEIGHT] + rate * (1.0 - moments[WEIGHT])
-    step = rate / weight
-    moments[WEIGHT] = weight
-    moments[MEAN] += step * (ret - moments[MEAN])
-    moments[SECOND] += step * (ret * ret - moments[SECOND])
-    var = moments[SECOND] - moments[MEAN] * moments[MEAN]
-    return math.sqrt(var) if var > 0.0 else 0.0
-
-
-@njit(cache=True)
-def dual_step(psi, std_hat, budget, lr_psi, psi_max):
-    """The projected dual-ascent step ``clip(psi + lr_psi (std_hat / B - 1), 0, psi_max)``; ``psi`` itself when
-    ``budget`` is 0 (no budget)."""
-    if budget <= 0.0:
-        return psi
-    psi = psi + lr_psi * (std_hat / budget - 1.0)
-    if psi < 0.0:
-        return 0.0
-    if psi > psi_max:
-        return psi_max
-    return psi
+# The moments' row (MEAN, SECOND, WEIGHT) and the two steps, compiled for the kernels from safevar.maths.budget.
+MEAN, SECOND, WEIGHT, MOMENTS = budget_maths.MEAN, budget_maths.SECOND, budget_maths.WEIGHT, budget_maths.MOMENTS
+running_std = njit(cache=True)(budget_maths.running_std)
+dual_step = njit(cache=True)(budget_maths.dual_step)
+wilson_interval = budget_maths.wilson_interval
+TOLERANCE = budget_maths.TOLERANCE
 
 
 def check_config(config: Any) -> None:
@@ -127,21 +104,6 @@ def check_feasible(config: Any, model: TabularModel) -> None:
             f"std_budget {config.std_budget:g} is below the smallest std any policy is known to reach on this map "
             f"({least:.2f}, the exact frontier at gamma {config.gamma:g}): no trial can meet it"
         )
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """The Wilson score interval (95% by default) of a proportion ``successes / n``."""
-    if n == 0:
-        return float("nan"), float("nan")
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    low = 0.0 if successes == 0 else max(0.0, centre - half)  # exact ends where rounding would miss them
-    high = 1.0 if successes == n else min(1.0, centre + half)
-    return low, high
-
-
-TOLERANCE = 1.05  # the "within 1.05 B" share of the summary: the std of the final policy is at most 1.05 B
 
 
 def budget_summary(config: Any, exact_stds, psi_final, std_estimate_final) -> dict:
