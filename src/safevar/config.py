@@ -60,6 +60,26 @@ def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
     return tp, False
 
 
+def _is_number_or_per_option(tp: Any) -> bool:
+    """``float | tuple[float, ...]`` (a psi or a budget: one number, or one value per option)."""
+    if typing.get_origin(tp) not in (typing.Union, types.UnionType):
+        return False
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    return len(args) == 2 and float in args and any(typing.get_origin(a) is tuple for a in args)
+
+
+def parse_number_or_per_option(text: str) -> float | tuple[float, ...]:
+    """``"0.1"`` -> 0.1, ``"8,8,20,20"`` -> (8.0, 8.0, 20.0, 20.0): the command-line form of a value that is one
+    number or one per option."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number or comma-separated numbers (one per option), got {text!r}"
+        ) from None
+    return values[0] if len(values) == 1 else values
+
+
 def add_config_arguments(
     parser: argparse.ArgumentParser,
     config_cls: type,
@@ -80,7 +100,9 @@ def add_config_arguments(
         help_text = field.metadata.get("help", "")
         origin = typing.get_origin(tp)
         kwargs: dict[str, Any] = {"default": None, "dest": field.name}
-        if origin is tuple:
+        if _is_number_or_per_option(tp):
+            kwargs.update(type=parse_number_or_per_option, metavar="X[,X...]")
+        elif origin is tuple:
             inner = typing.get_args(tp)[0] if typing.get_args(tp) else str
             kwargs.update(nargs="+", type=_scalar_parser(inner), metavar=inner.__name__.upper())
         else:

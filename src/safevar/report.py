@@ -257,6 +257,7 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS, mv_lambda:
         _draw(points, estimates, section, figures, stem, reps)
         lines += [f"![intervals](report/{stem}-intervals.png)", f"![curves](report/{stem}-curves.png)",
                   f"![profiles](report/{stem}-profiles.png)", ""]  # fmt: skip
+        lines += budget_table(points)
         risks = risk_estimates(points, mv_lambda, reps)
         if risks:
             lines += risk_table(points, risks, mv_lambda)
@@ -271,6 +272,34 @@ def write_report(dirs: list[Path], out: Path, reps: int = stats.REPS, mv_lambda:
     with atomic_open(path, "w", encoding="utf-8") as handle:
         handle.write("\n".join(lines))
     return path
+
+
+def budget_table(points: list[tuple[Point, ReportData]]) -> list[str]:
+    """The markdown lines of a section's std-budget table (none when no point had a budget): per budgeted point,
+    the share of trials whose final policy meets B and tolerance x B, with Wilson 95% intervals, how that was
+    measured, the final multipliers and the trials whose multiplier reached psi_max."""
+    from safevar.maths.budget import wilson_interval
+
+    rows = [(point, data.budget) for point, data in points if data.budget is not None]
+    if not rows:
+        return []
+    lines = ["Std budgets (psi learned per trial as a Lagrange multiplier; a trial meets the budget when its final "
+             "policy's std is at most B, for every option where there is one budget per option):", "",
+             "| point | trials | budget B | meets B [95% interval] | within tolerance x B [95% interval] | final psi, "
+             "mean (range) | trials at psi_max | measured by |", "|" + "---|" * 8]  # fmt: skip
+    for point, b in rows:
+        n = b.measured.shape[0]
+        met = int(np.all(b.measured <= b.budget, axis=1).sum())
+        within = int(np.all(b.measured <= b.tolerance * b.budget, axis=1).sum())
+        low, high = wilson_interval(met, n)
+        low_t, high_t = wilson_interval(within, n)
+        budget_text = ",".join(f"{v:g}" for v in b.budget)
+        cells = [label(point.values), str(n), budget_text, f"{met / n:.0%} [{low:.0%}, {high:.0%}]",
+                 f"{within / n:.0%} [{low_t:.0%}, {high_t:.0%}] (x {b.tolerance:g})",
+                 f"{b.psi_final.mean():.3g} ({b.psi_final.min():.3g}-{b.psi_final.max():.3g})",
+                 str(int(b.capped.sum())), b.measure]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def risk_estimates(

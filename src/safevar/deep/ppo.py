@@ -86,9 +86,28 @@ class PPOConfig:
     torch_threads: int = arg(1, "torch.set_num_threads for this training process")
     checkpoint_every: int = arg(10, "write the checkpoint every this many iterations (and at the end)")
     tensorboard: bool = arg(True, "write TensorBoard event files in the run directory")
+    # The variance budget (safevar.deep.budget): psi becomes each trial's own multiplier.
+    std_budget: float | None = arg(
+        None,
+        "std budget B on the raw undiscounted episode return (the units safevar evaluate reports, whatever "
+        "reward_scale and the normalisation do): psi starts at --psi and each trial moves its own psi by projected "
+        "dual ascent, once per iteration, until the running std of its episode returns meets B "
+        "(safevar.deep.budget); unset or 0: a fixed psi",
+    )
+    lr_psi: float = arg(
+        0.005, "std_budget only: the multiplier's step per iteration, psi += lr_psi min(std_hat / B - 1, 1)"
+    )
+    psi_max: float = arg(
+        1.0, "std_budget only: the multiplier is kept in [0, psi_max] (a trial at the cap is flagged)"
+    )
+    spread_rate: float = arg(
+        0.05,
+        "std_budget only: step of the running moments of the episode returns (a window of ~1/rate episodes)",
+    )
 
     def __post_init__(self) -> None:
-        """The checks of the shared fields (psi's are the agent's: one number, or one per option)."""
+        """The checks of the shared fields (psi's are the agent's: one number, or one per option; the budget's are
+        :func:`safevar.deep.budget.check_config`, called by the agent)."""
         check(bool(self.env), "env must not be empty")
         check(0 <= self.seed < 2**63, f"seed must be from 0 to 2**63 - 1, got {self.seed}")
         check(self.total_steps >= 1, f"total_steps must be >= 1, got {self.total_steps}")

@@ -109,7 +109,7 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict
-from safevar.deep import batch, ppo
+from safevar.deep import batch, budget, ppo
 from safevar.deep import checkpoint as ckpt_io
 from safevar.deep.checkpoint import CHECKPOINT_NAME
 from safevar.deep.envs import Snapshot, make_env
@@ -199,6 +199,11 @@ class Config(ppo.PPOConfig):
         check(
             self.action_noise >= 0 and math.isfinite(self.action_noise),
             f"action_noise must be a finite number >= 0, got {self.action_noise}",
+        )
+        budget.check_config(self)
+        check(
+            self.objective != "mvpi" or not budget.budgeted(self),
+            "std_budget moves psi, and objective mvpi takes psi = 0: a budget needs objective variance-critic",
         )
 
 
@@ -409,7 +414,8 @@ class _Trials(batch.Trials):
 
     def __init__(self, configs: list[Config], obs_dim: int, act_dim: int) -> None:
         config = configs[0]
-        super().__init__(configs, (obs_dim,), config.norm_obs, METRICS)
+        budgeted = budget.budgeted(config)
+        super().__init__(configs, (obs_dim,), config.norm_obs, METRICS + (budget.METRICS if budgeted else ()))
         generators = [torch.Generator().manual_seed(c.seed) for c in configs]
         self.agent = Agent(generators, obs_dim, act_dim, config.hidden_size)
         # Built after the agent, so that its initialisation never changes the agent's: psi = 0 is plain PPO.
@@ -423,6 +429,8 @@ class _Trials(batch.Trials):
             self.buffers.append(ParameterBuffer(self.sigma))
         self.optimizer = BatchedAdam(self.buffers, eps=1e-5)
         self.psi = np.array([[c.psi] for c in configs])  # [K, 1], broadcasts against [T, K, E]
+        # With a std budget each trial's psi is its own multiplier, moved after each update (safevar.deep.budget).
+        self.multipliers = budget.Multipliers(configs, self.psi) if budgeted else None
 
     def action_std(self) -> np.ndarray:
         """``exp(log_std)`` per trial, ``[K, 1, act_dim]`` float64 (one trial at a time: K-independent)."""
@@ -434,6 +442,7 @@ class _Trials(batch.Trials):
             "agent": self.buffers[0].trial_state(k),
             "sigma": self.buffers[1].trial_state(k) if self.sigma is not None else {},
             "optimizer": self.optimizer.trial_state(k),
+            **({"budget": self.multipliers.save(k)} if self.multipliers is not None else {}),
         }
 
     def load(self, k: int, ckpt: dict[str, Any]) -> None:
@@ -441,6 +450,9 @@ class _Trials(batch.Trials):
         if self.sigma is not None:
             self.buffers[1].load_trial_state(k, ckpt["sigma"])
         self.optimizer.load_trial_state(k, ckpt["optimizer"])
+        if self.multipliers is not None:
+            self.multipliers.load(k, ckpt["budget"])
+            self.psi[k] = self.multipliers.psi[k]
 
     def parameters(self, k: int) -> dict[str, torch.Tensor]:
         parameters = {f"agent.{n}": t for n, t in self.buffers[0].trial_state(k).items()}
@@ -467,6 +479,10 @@ class _Group(batch.TrialGroup):
 
     def learn(self, rollout: dict[str, Any]) -> dict[str, Any]:
         return _learn(self, rollout)
+
+    def observe(self, k: int, row: dict[str, float], stats: dict[str, np.ndarray]) -> None:
+        budget.warn_capped(self.state, k, row, f"safe-ppo psi={self.state.configs[k].psi:g} seed "
+                           f"{self.state.configs[k].seed}")  # fmt: skip
 
     @staticmethod
     def read_checkpoint(path: Path) -> dict[str, Any]:
@@ -603,6 +619,9 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
             for k in range(k_trials)
         ]
     )
+    if state.multipliers is not None:  # the budget's step, after the update: psi for the next iteration
+        stats.update(budget.step_all(state.multipliers, [[returns] for returns in rollout["finished"]]))
+        state.psi[:] = state.multipliers.psi
     return stats
 
 

@@ -113,6 +113,18 @@ class Point:
 
 
 @dataclasses.dataclass(frozen=True)
+class BudgetData:
+    """A budgeted point's figures for ``safevar report``: what each trial's final policy measured against B."""
+
+    budget: np.ndarray  # [C]: the std budget, one per constraint (one for all options, or one per option)
+    measured: np.ndarray  # [trials, C]: each trial's std of what the budget constrains, at the end
+    measure: str  # how ``measured`` was taken, in words ("exact std of G", "std of the 100 test episodes")
+    tolerance: float  # the share "within tolerance x B" is reported beside "at most B"
+    psi_final: np.ndarray  # [trials, W]: each trial's final multiplier(s)
+    capped: np.ndarray  # [trials]: whether a trial's multiplier reached psi_max
+
+
+@dataclasses.dataclass(frozen=True)
 class ReportData:
     """What a report reads from a point: per-trial numbers, all with a leading trials axis."""
 
@@ -127,6 +139,7 @@ class ReportData:
     rollouts: np.ndarray | None = None  # [trials, episodes]: returns of each final policy's test rollouts
     # further per-trial figures of the final policies (name -> [trials]), e.g. FrozenPointMass's frozen share
     per_trial: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    budget: BudgetData | None = None  # a point trained with a std budget
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict
+from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict, psi_text
 from safevar.io import read_json, write_json
 from safevar.runs import psi_runs
 from safevar.runs.algorithms import LEGACY_SWEEP_ALGORITHM, Algorithm, JobSpec, Point, ReportData
@@ -229,6 +229,11 @@ class DeepFamily:
             "final_score": np.array([r["final_score"] for r in runs]),  # [trials]
         }
         arrays.update(self.job_arrays(job, config, configs, paths, length))
+        if budget_of(config):  # the multipliers' course, and the test episodes that say whether B was met
+            arrays.update(budget_arrays(paths, length))
+            if "test_returns" not in arrays:
+                ckpts = [agent.load_checkpoint(c) for c in checkpoints]
+                arrays["test_returns"] = np.stack([agent.evaluate(c, BUDGET_TEST_EPISODES) for c in ckpts])
         return arrays, ({"resumed_from_step": resumed} if resumed else {})
 
     def check(self, config: Any, env: str, env_kwargs: dict, options: dict) -> None:
@@ -256,6 +261,136 @@ class DeepFamily:
 
 
 _CHECKED_ENVS: set[tuple[str, str]] = set()
+
+
+# ------------------------------------------------------------------------------------------------ the budget
+BUDGET_TEST_EPISODES = (
+    100  # a budgeted job's test episodes per trial (test_episodes, where set, takes their place)
+)
+
+
+def budget_of(config: Any) -> tuple[float, ...]:
+    """The config's std budgets (empty without one; :func:`safevar.deep.budget.budgets`, without torch)."""
+    value = getattr(config, "std_budget", None)
+    values = () if value is None else tuple(value) if isinstance(value, tuple | list) else (value,)
+    return () if all(v == 0 for v in values) else tuple(float(v) for v in values)
+
+
+def budget_arrays(paths: list[Path], length: int) -> dict[str, np.ndarray]:
+    """A budgeted job's ``psi_trace`` and ``return_std_trace`` ``[trials, iterations, C]`` and ``psi_capped
+    [trials]``, from each trial's metrics.csv (the columns of :func:`safevar.deep.budget.metric_names`)."""
+    psi, spread, capped = [], [], []
+    for path in paths:
+        header, rows = psi_runs.read_table(path / "metrics.csv")
+        columns = [i for i, name in enumerate(header) if name == "psi" or name.startswith("psi_option_")]
+        stds = [
+            i for i, name in enumerate(header) if name == "return_std" or name.startswith("return_std_option")
+        ]
+        flags = [i for i, name in enumerate(header) if name.startswith("psi_capped")]
+        psi.append(rows[:length, columns])
+        spread.append(rows[:length, stds])
+        capped.append(bool(rows[:, flags].any()) if rows.size else False)
+    return {"psi_trace": np.stack(psi), "return_std_trace": np.stack(spread), "psi_capped": np.array(capped)}
+
+
+def budget_data(point: Point) -> Any:
+    """The :class:`~safevar.runs.algorithms.BudgetData` of a budgeted point (None without a budget): each trial's
+    within-policy std of its test episodes against B; with one budget per option, the running estimate of each
+    option's spread at the end (the test episodes do not record the returns after each initiation)."""
+    from safevar.maths.budget import DEEP_TOLERANCE
+    from safevar.runs.algorithms import BudgetData
+
+    budgets = budget_of(point.config)
+    if not budgets or "psi_trace" not in point.arrays[0]:
+        return None
+    psi = np.concatenate([a["psi_trace"][:, -1] for a in point.arrays])
+    estimate = np.concatenate([a["return_std_trace"][:, -1] for a in point.arrays])
+    capped = np.concatenate([a["psi_capped"] for a in point.arrays])
+    if len(budgets) == 1 and "test_returns" in point.arrays[0]:
+        returns = np.concatenate([a["test_returns"] for a in point.arrays])
+        measured = np.std(returns, axis=1, ddof=1)[:, None]
+        measure = f"std of the {returns.shape[1]} test episodes of the final policy (ddof 1)"
+    else:
+        measured = estimate
+        measure = "running std of the training returns after each option's initiations, at the end (estimate)"
+    return BudgetData(np.array(budgets), measured, measure, DEEP_TOLERANCE, psi, capped)
+
+
+def budget_fields(point: Point) -> dict[str, Any]:
+    """The budget's ``summary.json`` fields of a point (empty without one): the share of trials whose final policy
+    meets B (and 1.1 B), with Wilson 95% intervals, how that was measured, each trial's final psi and spread
+    estimate, and how many trials' multipliers reached psi_max."""
+    from safevar.maths.budget import wilson_interval
+
+    data = budget_data(point)
+    if data is None:
+        return {}
+    n = data.measured.shape[0]
+    met = int(np.all(data.measured <= data.budget, axis=1).sum())
+    within = int(np.all(data.measured <= data.tolerance * data.budget, axis=1).sum())
+    budgets = data.budget.tolist()
+    estimate = np.concatenate([a["return_std_trace"][:, -1] for a in point.arrays])
+    return {
+        "std_budget": budgets[0] if len(budgets) == 1 else budgets,
+        "budget_measure": data.measure,
+        "budget_measured_std_per_trial": data.measured[:, 0].tolist()
+        if len(budgets) == 1
+        else data.measured.tolist(),
+        "budget_met_share": met / n,
+        "budget_met_interval": list(wilson_interval(met, n)),
+        f"budget_within_{round(100 * (data.tolerance - 1))}pct_share": within / n,
+        f"budget_within_{round(100 * (data.tolerance - 1))}pct_interval": list(wilson_interval(within, n)),
+        "psi_final_per_trial": data.psi_final[:, 0].tolist()
+        if data.psi_final.shape[1] == 1
+        else data.psi_final.tolist(),
+        "psi_final_mean": float(data.psi_final.mean()),
+        "psi_at_cap_trials": int(data.capped.sum()),
+        "return_std_estimate_final_per_trial": estimate[:, 0].tolist()
+        if len(budgets) == 1
+        else estimate.tolist(),
+    }
+
+
+def draw_budgets(out: Path, points: list[Point], labels: list[str], agent: str, env_id: str) -> None:
+    """``budget.png``: for every budgeted point, each trial's psi and running std of its episode returns against
+    B over training (one row per point and constraint); nothing without a budget."""
+    from safevar.analysis.budget_plots import budget_traces
+    from safevar.io import save_figure
+
+    rows = [(p, label, c) for p, label in zip(points, labels, strict=True) if "psi_trace" in p.arrays[0]
+            for c in range(len(budget_of(p.config)))]  # fmt: skip
+    if not rows:
+        return
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(rows), 2, figsize=(12, 4.2 * len(rows)), squeeze=False)
+    for row, (point, label, c) in zip(axes, rows, strict=True):
+        steps, _, _ = merge_point(point)
+        length = steps.size
+        psi = np.concatenate([a["psi_trace"][:, :length, c] for a in point.arrays])
+        spread = np.concatenate([a["return_std_trace"][:, :length, c] for a in point.arrays])
+        budgets = budget_of(point.config)
+        which = f", option {c}" if len(budgets) > 1 else ""
+        budget_traces(psi, spread, budgets[c], axes=row, x=steps, x_label="environment steps",
+                      std_label="running std of the episode return" if len(budgets) == 1 else
+                      "running std of the return after an initiation",
+                      title=f"{agent} on {env_id}, std budget {budgets[c]:g}{which} ({label})")  # fmt: skip
+    save_figure(fig, out / "budget.png", dpi=100)
+
+
+def print_budgets(summary: dict[str, Any]) -> None:
+    """One line per budgeted point of a deep summary: the share of trials that meet B by their test episodes."""
+    for row in summary.get("psi", []):
+        if row.get("std_budget") is None:
+            continue
+        low, high = row["budget_met_interval"]
+        within = next(k for k in row if k.startswith("budget_within_") and k.endswith("_share"))
+        print(
+            f"std budget {psi_text(row['std_budget'])}: {row['budget_met_share']:.0%} of "
+            f"{row['trials']} trials meet it (95% interval {low:.0%}-{high:.0%}), {row[within]:.0%} within "
+            f"{within.split('_')[2].replace('pct', '%')} of it; final psi {row['psi_final_mean']:.3g} on average, "
+            f"{row['psi_at_cap_trials']} trials at psi_max ({row['budget_measure']})"
+        )
 
 
 # ----------------------------------------------------------------------------------------- summary and figures
@@ -295,7 +430,7 @@ def score_report(point: Point) -> ReportData:
         )
     return ReportData(curves=scores, final=finals, x=steps, x_label="environment steps",
                       y_label="score (mean return of the last 100 episodes)", spread=finals[:, None],
-                      rollouts=rollouts, per_trial=per_trial)  # fmt: skip
+                      rollouts=rollouts, per_trial=per_trial, budget=budget_data(point))  # fmt: skip
 
 
 SAFE_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:purple", "tab:orange", "tab:brown")

@@ -56,7 +56,9 @@ def add_frontier(
                 run["budget_frontier_gap"] = None
             continue
         run.update(frontier_fields(front, run[MEANS], run[STDS]))
-        if run.get("std_budget") is not None:  # what the budget's best policy would have: the frontier at B
+        if isinstance(run.get("std_budget"), list):  # budgets per option: none is on the start return
+            run["budget_frontier_gap"] = None
+        elif run.get("std_budget") is not None:  # what the budget's best policy would have: the frontier at B
             best = exact.frontier_mean_at(front, run["std_budget"])
             run["budget_frontier_gap"] = float(np.mean(best - np.asarray(run[MEANS], dtype=float)))
         points[label] = list(zip(run[MEANS], run[STDS], strict=True))

@@ -34,7 +34,7 @@ from safevar.envs.model import TabularModel
 from safevar.io import save_figure
 from safevar.runs.rundir import exact_summary, learning_summary, psi_label, psi_slug
 from safevar.runs.tabular_family import TabularFamily
-from safevar.tabular import option_model, safe_oc
+from safevar.tabular import budget, option_model, safe_oc
 from safevar.tabular.budget import budget_summary
 from safevar.tabular.rollouts import Rollouts, sample_option_rollouts
 
@@ -110,13 +110,35 @@ def summarise(result: safe_oc.Result, rollouts: Rollouts) -> dict:
         "policy_over_options": config.policy_over_options,
         "mean_episode_length_last100": window_mean(result.episode_lengths),
         # with a std budget: the share of trials that meet it, each trial's final psi (safevar.tabular.budget)
-        **budget_summary(
-            config,
-            exact["exact_start_return_std_per_trial"],
-            result.psi_final,
-            result.return_std_trace[:, -1],
+        **(
+            option_budget_fields(result)
+            if budget.per_option(config)
+            else budget_summary(
+                config,
+                exact["exact_start_return_std_per_trial"],
+                result.psi_final,
+                result.return_std_trace[:, -1],
+            )
         ),
         "mean_abs_td_last100": window_mean(result.abs_td_errors),
+    }
+
+
+def option_budget_fields(result: safe_oc.Result) -> dict:
+    """The summary fields of a point with one budget per option: the exact initiations per episode, mean and std of
+    the return after each option's initiations per trial (:func:`safevar.tabular.budget.exact_option_returns`),
+    and the shares of trials that meet each option's budget by them (:func:`~safevar.tabular.budget.option_budget_summary`)."""
+    config = result.config
+    per_trial = [
+        budget.exact_option_returns(result.model, pi, beta, mu, config.gamma)
+        for pi, beta, mu in zip(result.intra_policy, result.termination, result.option_policy, strict=True)
+    ]
+    initiations, means, stds = (np.array([trial[i] for trial in per_trial]) for i in range(3))
+    return {
+        **budget.option_budget_summary(config, stds, result.psi_final, result.option_std_trace[:, -1]),
+        "exact_option_initiations_per_trial": initiations.tolist(),
+        "exact_option_return_mean_per_trial": means.tolist(),
+        "exact_option_return_std_per_trial": stds.tolist(),
     }
 
 

@@ -13,6 +13,8 @@ Layout of ``--out DIR`` (the deep family's)::
     DIR/score.png  DIR/score_std.png  the paper's Fig. 3: score vs steps with +-1 std bands; averaged std per psi
     DIR/visitation.png                on safevar/FrozenPointMass-v0 only: test-rollout heat maps, one per psi
                                       (and the frozen share of the test steps in summary.json; see point_mass_visits)
+    DIR/budget.png                    with --std-budget: each trial's psi and running std against B over training
+                                      (and in summary.json the share of trials whose 100 test episodes meet B)
 
 The score is the mean raw return of the last 100 training episodes.
 """
@@ -63,6 +65,7 @@ def write_outputs(
         steps, scores, entry = deep_family.score_entry(point)
         curves[point.config.psi if only_psi else _label(point.values)] = (steps, scores)
         entry.update(point_mass_visits.summary_fields(point.arrays))
+        entry.update(deep_family.budget_fields(point))
         if not only_psi:
             entry.update({k: v for k, v in point.values.items() if k != "psi"})
         per_psi.append(entry)
@@ -71,9 +74,10 @@ def write_outputs(
     save_figure(deep_family.score_axes(curves, env).figure, out / "score.png", dpi=100)
     labels = None if only_psi else [_label(p.values) for p in points]
     save_figure(deep_family.std_axes(per_psi, env, labels=labels).figure, out / "score_std.png", dpi=100)
+    names = labels or [_objective_label(p.config) for p in points]
     if "test_visits" in points[0].arrays[0]:
-        names = labels or [_objective_label(p.config) for p in points]
         point_mass_visits.draw(points, names, env, out / "visitation.png")
+    deep_family.draw_budgets(out, points, names, "Safe PPO", env)
     return summary
 
 
@@ -94,6 +98,7 @@ def print_summary(summary: dict[str, Any]) -> None:
             f"{row['psi']:>6g} {row['trials']:>6d} {row['steps']:>9d} {row['final_score_mean']:>11.1f} "
             f"{row['final_score_std']:>9.1f} {row['averaged_across_trial_std']:>9.1f}"
         )
+    deep_family.print_budgets(summary)
     sys.stdout.flush()
 
 

@@ -20,6 +20,9 @@ Files in ``DIR/`` (every tabular agent):
   ``std_budget [P]`` (0: none), ``psi_trace`` and ``return_std_trace`` ``[P, trials, episodes]``; ``budget.png``
   draws them per trial against B; each budgeted summary entry has the share of trials that meet B (exactly, with a
   Wilson interval) and ``budget_frontier_gap``; a budget below the map's frontier is refused before training.
+- with one budget per option (Safe OC, ``std_budget = (B_0, ..)``) on any point: ``returns.npz`` also holds
+  ``option_std_budget [P, W]`` (0: none; ``std_budget`` is NaN for such a point), ``option_psi_trace`` and
+  ``option_std_trace`` ``[P, trials, episodes, W]``; ``budget.png`` has a row per option.
 """
 
 from __future__ import annotations
@@ -179,6 +182,13 @@ class TabularFamily:
     def load_point(self, point: Point, model: TabularModel) -> tuple[Any, Rollouts]:
         """The ``(Result, Rollouts)`` of a finished point, rebuilt from its job's arrays."""
         arrays = point.arrays[0]
+        if "result.option_psi_trace" not in arrays and "options" in {
+            f.name for f in dataclasses.fields(point.config)
+        }:
+            # a Safe OC job written before per-option budgets: its options' traces are unknown (NaN), one slot
+            trials, options = arrays["result.returns"].shape[0], point.config.options
+            unknown = np.full((trials, 1, options), np.nan)
+            arrays = {**arrays, "result.option_psi_trace": unknown, "result.option_std_trace": unknown}
         result = unpack(self.agent.Result, arrays, "result.", config=point.config, seed=point.config.seed,
                         seconds=float(arrays["seconds"]), model=model)  # fmt: skip
         return result, unpack(Rollouts, arrays, "rollouts.")
@@ -205,6 +215,12 @@ class TabularFamily:
             arrays["std_budget"] = np.array([c.std_budget or 0.0 for c in configs], dtype=float)
             arrays["psi_trace"] = np.stack([r.psi_trace for r, _ in results])
             arrays["return_std_trace"] = np.stack([r.return_std_trace for r, _ in results])
+        if any(budget.budgeted(c) and budget.per_option(c) for c in configs):  # each option's psi_w, estimate
+            per_point = [np.nan if budget.per_option(c) else c.std_budget or 0.0 for c in configs]
+            arrays["std_budget"] = np.array(per_point, dtype=float)
+            arrays["option_std_budget"] = np.stack([budget.option_budgets(c, c.options) for c in configs])
+            arrays["option_psi_trace"] = np.stack([r.option_psi_trace for r, _ in results])
+            arrays["option_std_trace"] = np.stack([r.option_std_trace for r, _ in results])
         write_npz(out / "returns.npz", **arrays)
         labels = point_labels(points)
         legend = [psi_label(c.psi) for c in configs] if labels is None else [label for label, _ in labels]
@@ -267,13 +283,22 @@ def draw_budgets(out: Path, title: str, results: list, legend: list[str]) -> Non
 
     from safevar.analysis.budget_plots import budget_traces
 
-    fig, axes = plt.subplots(len(budgeted), 2, figsize=(12, 4.2 * len(budgeted)), squeeze=False)
-    for row, (result, label) in zip(axes, budgeted, strict=True):
+    rows = []  # (psi [trials, episodes], std estimate, B, title, what the estimate is of), one per budget
+    for result, label in budgeted:
         config = result.config
-        budget_traces(
-            result.psi_trace, result.return_std_trace, config.std_budget, axes=row,
-            title=f"{title}, std budget {config.std_budget:g} ({label})", smoothing=max(1, config.episodes // 500),
-        )  # fmt: skip
+        if not budget.per_option(config):
+            rows.append((result.psi_trace, result.return_std_trace, config.std_budget,
+                         f"{title}, std budget {config.std_budget:g} ({label})", "running std of G"))  # fmt: skip
+            continue
+        for w, b in enumerate(config.std_budget):  # each option's multiplier against its own budget
+            rows.append((result.option_psi_trace[..., w], result.option_std_trace[..., w], b,
+                         f"{title}, option {w}, std budget {b:g} ({label})",
+                         f"running std after option {w}'s initiations"))  # fmt: skip
+    fig, axes = plt.subplots(len(rows), 2, figsize=(12, 4.2 * len(rows)), squeeze=False)
+    for row, (psi, spread, b, row_title, std_label) in zip(axes, rows, strict=True):
+        smoothing = max(1, psi.shape[1] // 500)
+        budget_traces(psi, spread, b, axes=row, title=row_title, smoothing=smoothing)
+        row[1].set_ylabel(std_label)
     fig.tight_layout()
     save_figure(fig, out / "budget.png")
 
@@ -286,6 +311,9 @@ def print_budgets(summary: dict, file=None) -> None:
     for run in summary["runs"]:
         if run.get("std_budget") is None:
             continue
+        if isinstance(run["std_budget"], list):
+            print_option_budgets(run, file)
+            continue
         low, high = run["budget_met_interval"]
         gap = run.get("budget_frontier_gap")
         gap_text = "" if gap is None else f"; frontier mean at B minus the mean: {gap:.2f}"
@@ -295,3 +323,21 @@ def print_budgets(summary: dict, file=None) -> None:
             f"final psi {run['psi_final_mean']:.4g} on average, {run['psi_at_cap_trials']} at psi_max{gap_text}",
             file=file,
         )
+
+
+def print_option_budgets(run: dict, file) -> None:
+    """One line per point with a budget per option: the share of trials where every option meets its budget, and
+    each option's share, by the exact std of the return after its initiations."""
+    budgets = run["std_budget"]
+    low, high = run["budget_met_interval"]
+    each = ", ".join(
+        f"option {w} (B {b:g}) {share:.0%}" for w, (b, share) in enumerate(zip(budgets, run["option_budget_met_share"],
+                                                                              strict=True)) if share is not None
+    )  # fmt: skip
+    psi = ",".join(f"{p:.3g}" for p in run["psi_final_mean_per_option"])
+    print(
+        f"std budget per option {','.join(f'{b:g}' for b in budgets)}: {run['budget_met_share']:.0%} of "
+        f"{run['trials']} trials meet every option's exactly (95% interval {low:.0%}-{high:.0%}); {each}; final psi "
+        f"per option {psi} on average, {run['psi_at_cap_trials']} trials at psi_max",
+        file=file,
+    )

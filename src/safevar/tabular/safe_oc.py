@@ -110,7 +110,9 @@ past the goal's value: measured here, the agent then rarely reaches the goal).
 Each trial has its own random stream (:mod:`safevar.tabular.sampling`); all trials run as parallel threads of one
 compiled kernel and the same config and seed give the same arrays bit for bit. With ``std_budget`` set, psi is each trial's
 own Lagrange multiplier, moved once per episode toward the spread the budget allows (:mod:`safevar.tabular.budget`);
-without it every number is what it was before the budget existed. :func:`train_reference` is the same
+with one budget per option, each ``psi_w`` is moved by the running std of the returns that follow option ``w``'s
+initiations (re-picks included) against its own ``B_w``, and only in episodes where ``w`` was initiated;
+without a budget every number is what it was before the budget existed. :func:`train_reference` is the same
 algorithm in plain Python; the tests hold the kernel to it step for step.
 """
 
@@ -150,12 +152,14 @@ class Config:
         0.0,
         "variance penalty psi >= 0: one number, or one value per option (0 is the risk-neutral Option-Critic)",
     )
-    std_budget: float | None = arg(
+    std_budget: float | tuple[float, ...] | None = arg(
         None,
         "std budget B on the discounted return from the start distribution (the units of the exact evaluator's G "
         "and summary.json's): psi becomes each trial's own multiplier (every option's psi_w moves by the same "
         "step), moved once per episode by projected dual ascent until the running std of the trial's discounted "
-        "returns meets B (safevar.tabular.budget); unset or 0: a fixed psi",
+        "returns meets B (safevar.tabular.budget); or one budget per option joined by commas (8,8,20,20): option w "
+        "gets its own multiplier psi_w, moved by the running std of the returns that follow its initiations "
+        "against B_w (0: no budget for that option); unset or 0: a fixed psi",
     )
     lr_psi: float = arg(
         0.00002, "std_budget only: the multiplier's step per episode, psi_w += lr_psi (std_hat / B - 1)"
@@ -213,6 +217,8 @@ class Config:
     seed: int = arg(0, "seed of every random draw; each trial gets its own stream from it")
 
     def __post_init__(self) -> None:
+        # "8,8,20,20" from the command line, a list from TOML or JSON: a number or a tuple, as psi
+        object.__setattr__(self, "std_budget", budget.parse_budget(self.std_budget))
         check(self.options >= 1, f"options must be >= 1, got {self.options}")
         psi = self.psi if isinstance(self.psi, tuple) else (self.psi,)
         check(len(psi) > 0, "psi needs at least one value")
@@ -295,6 +301,11 @@ class Result:
     # std_budget), and the running std of the discounted returns up to that episode (safevar.tabular.budget)
     psi_trace: NDArray[np.float64]
     return_std_trace: NDArray[np.float64]
+    # [trials, episodes, W] with per-option budgets ([trials, 1, W], the last episode's, otherwise): each psi_w after
+    # each episode's multiplier steps, and the running std of the returns that follow option w's initiations (NaN
+    # before w's first initiation)
+    option_psi_trace: NDArray[np.float64]
+    option_std_trace: NDArray[np.float64]
     psi_final: NDArray[np.float64]  # [trials, W]: each trial's psi_w at the end
     config: Config
     seed: int
@@ -419,6 +430,7 @@ def _tables(config: Config, model: TabularModel):
 
 def _outputs(config: Config):
     shape = (config.trials, config.episodes)
+    option_episodes = config.episodes if budget.per_option(config) else 1
     return {
         "returns": np.zeros(shape),
         "discounted_returns": np.zeros(shape),
@@ -428,13 +440,18 @@ def _outputs(config: Config):
         "frozen_steps": np.zeros(shape, np.int64),
         "psi_trace": np.zeros(shape),
         "return_std_trace": np.zeros(shape),
+        # every episode with per-option budgets; otherwise only the last episode's (one slot, rewritten)
+        "option_psi_trace": np.zeros((config.trials, option_episodes, config.options)),
+        "option_std_trace": np.zeros((config.trials, option_episodes, config.options)),
     }
 
 
-def _multipliers(config: Config) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Each trial's psi_w ``[trials, W]`` (its multipliers with a budget) and its running return moments."""
+def _multipliers(config: Config) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Each trial's psi_w ``[trials, W]`` (its multipliers with a budget), its running return moments ``[trials,
+    3]`` and those of the returns after each option's initiations ``[trials, W, 3]``."""
     psi = np.tile(config.psi_per_option, (config.trials, 1))
-    return psi, np.zeros((config.trials, budget.MOMENTS))
+    moments = np.zeros((config.trials, budget.MOMENTS))
+    return psi, moments, np.zeros((config.trials, config.options, budget.MOMENTS))
 
 
 def _result(config, model, tables, outs, steps, seconds, psi) -> Result:
@@ -452,6 +469,7 @@ def _scalars(config: Config) -> tuple:
         float(config.option_temperature), float(config.epsilon), config.variance_td == "sampled",
         CRITIC_BIASES.index(config.critic_bias), bool(config.baseline), float(config.deliberation_cost),
         budget.kernel_budget(config), float(config.lr_psi), float(config.psi_max), float(config.spread_rate),
+        budget.option_budgets(config, config.options),
     )  # fmt: skip
 
 
@@ -479,7 +497,7 @@ def train(
     outs = _outputs(config)
     steps = np.zeros(config.trials, np.int64)
     rng = trial_seeds(config.seed, config.trials)
-    psi, moments = _multipliers(config)
+    psi, moments, option_moments = _multipliers(config)
     started = time.perf_counter()
     bar = tqdm(
         total=config.episodes,
@@ -491,13 +509,13 @@ def train(
     def run(first: int, count: int) -> None:
         _train_kernel(
             sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std, sp.terminal, sp.start_cum, sp.frozen,
-            *tables.values(), rng, first, count, config.max_steps, psi, moments, *_scalars(config), *outs.values(),
-            steps,
+            *tables.values(), rng, first, count, config.max_steps, psi, moments, option_moments, *_scalars(config),
+            *outs.values(), steps,
         )  # fmt: skip
 
     for first in range(0, config.episodes, chunk_episodes):
         count = min(chunk_episodes, config.episodes - first)
-        run_episodes_checked(run, first, count, [*tables.values(), rng, steps, psi, moments], tables,
+        run_episodes_checked(run, first, count, [*tables.values(), rng, steps, psi, moments, option_moments], tables,
                              f"safe-oc psi={psi_text(config.psi)}")  # fmt: skip
         bar.update(count)
         if on_chunk is not None:
@@ -514,9 +532,10 @@ def train(
 def _run_trial(
     t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
     theta, nu, kappa, q_u, q_omega, sigma, q_u_weight, q_omega_weight, sigma_weight, rng, first, count, max_steps,
-    psi, moments, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature,
-    epsilon, sampled_td, critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate,
-    returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, steps,
+    psi, moments, option_moments, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature,
+    option_temperature, epsilon, sampled_td, critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate,
+    option_budgets, returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace,
+    option_psi_trace, option_std_trace, steps,
 ):  # fmt: skip
     S, W, A = q_u.shape
     # Caches of pi, beta and mu, recomputed row by row whenever their parameters change.
@@ -530,13 +549,20 @@ def _run_trial(
         option_row(mode, kappa[s], q_omega[s], option_temperature, epsilon, mu[s])
     sigma_omega2 = np.empty(W)
     q_hat2 = np.empty(W)
+    # The episode's rewards, the option initiated at each step (-1: none) and the returns that follow each step.
+    rewards = np.empty(max_steps)
+    initiated = np.empty(max_steps + 1, np.int64)
+    following = np.empty(max_steps)
     for ep in range(first, first + count):
         s = sample_start(rng, t, start_cum)
         w = sample_probs(rng, t, mu[s])
         a = sample_probs(rng, t, pi[s, w])
+        initiated[0] = w
         ret, disc_ret, discount, td_sum, n_switch, n_frozen, k = 0.0, 0.0, 1.0, 0.0, 0, 0, 0
         while k < max_steps:
             s2, r = sample_step(rng, t, s, a, next_state, cum_prob, r_mean, r_std)
+            rewards[k] = r
+            initiated[k + 1] = -1
             k += 1
             if frozen[s]:
                 n_frozen += 1
@@ -550,6 +576,7 @@ def _run_trial(
                 b2 = beta[s2, w]
                 if uniform(rng, t) < b2:
                     w2 = sample_probs(rng, t, mu[s2])
+                    initiated[k] = w2  # an initiation at step k, a re-pick of w included
                 if w2 != w:
                     n_switch += 1
                 a2 = sample_probs(rng, t, pi[s2, w2])
@@ -638,10 +665,22 @@ def _run_trial(
         steps[t] += k
         # The multipliers: one projected dual-ascent step per episode, every option's by the same error.
         std_hat = budget.running_std(moments, disc_ret, spread_rate)
-        psi_sum = 0.0
         for o in range(W):
             psi[o] = budget.dual_step(psi[o], std_hat, std_budget, lr_psi, psi_max)
+        # Per-option budgets: the returns after each initiation into its option's moments, then psi_w's own step
+        # (no-ops for psi without per-option budgets: B_w = 0; the estimates are kept all the same).
+        budget.initiation_returns(rewards, k, gamma, following)
+        budget.option_budget_step(
+            option_moments, psi, initiated, following, k, spread_rate, option_budgets, lr_psi, psi_max
+        )
+        psi_sum = 0.0
+        slot = min(
+            ep, option_psi_trace.shape[1] - 1
+        )  # one slot per episode, or one for all (no per-option budget)
+        for o in range(W):
             psi_sum += psi[o]
+            option_psi_trace[t, slot, o] = psi[o]
+            option_std_trace[t, slot, o] = budget.moments_std(option_moments[o])
         psi_trace[t, ep] = psi_sum / W
         std_trace[t, ep] = std_hat
 
@@ -650,18 +689,20 @@ def _run_trial(
 def _train_kernel(
     next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
     theta, nu, kappa, q_u, q_omega, sigma, q_u_weight, q_omega_weight, sigma_weight, rng, first, count, max_steps,
-    psi, moments, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature,
-    epsilon, sampled_td, critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate,
-    returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, steps,
+    psi, moments, option_moments, mode, gamma, gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature,
+    option_temperature, epsilon, sampled_td, critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate,
+    option_budgets, returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace,
+    option_psi_trace, option_std_trace, steps,
 ):  # fmt: skip
     for t in prange(theta.shape[0]):
         _run_trial(
             t, next_state, cum_prob, r_mean, r_std, terminal, start_cum, frozen,
             theta[t], nu[t], kappa[t], q_u[t], q_omega[t], sigma[t], q_u_weight[t], q_omega_weight[t],
-            sigma_weight[t], rng, first, count, max_steps, psi[t], moments[t], mode, gamma, gamma_bar, lr_c, lr_s,
-            lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon, sampled_td, critic_bias, baseline,
-            xi, std_budget, lr_psi, psi_max, spread_rate,
-            returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, steps,
+            sigma_weight[t], rng, first, count, max_steps, psi[t], moments[t], option_moments[t], mode, gamma,
+            gamma_bar, lr_c, lr_s, lr_intra, lr_term, lr_kappa, temperature, option_temperature, epsilon, sampled_td,
+            critic_bias, baseline, xi, std_budget, lr_psi, psi_max, spread_rate, option_budgets,
+            returns, discounted, abs_td, switches, lengths, frozen_steps, psi_trace, std_trace, option_psi_trace,
+            option_std_trace, steps,
         )  # fmt: skip
 
 
@@ -680,11 +721,12 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
     outs = _outputs(config)
     steps = np.zeros(config.trials, np.int64)
     rng = trial_seeds(config.seed, config.trials)
-    psi_all, moments_all = _multipliers(config)
+    psi_all, moments_all, option_moments_all = _multipliers(config)
+    option_budgets = budget.option_budgets(config, W)
     gamma, mode = config.gamma, config.mode
     started = time.perf_counter()
     for t in range(config.trials):
-        psi, moments = psi_all[t], moments_all[t]
+        psi, moments, option_moments = psi_all[t], moments_all[t], option_moments_all[t]
         theta, nu, kappa = tables["theta"][t], tables["nu"][t], tables["kappa"][t]
         q_u, q_omega, sigma = tables["q_u"][t], tables["q_omega"][t], tables["sigma"][t]
         weight_u, weight_omega = tables["q_u_weight"][t], tables["q_omega_weight"][t]
@@ -708,8 +750,10 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
             w = sample_probs(rng, t, mu(s))
             a = sample_probs(rng, t, pi(s, w))
             discount = 1.0
+            rewards, initiated = [], {0: w}  # step index -> the option initiated at that step
             for k in range(1, config.max_steps + 1):
                 s2, r = sample_step(rng, t, s, a, sp.next_state, sp.cum_prob, sp.reward_mean, sp.reward_std)
+                rewards.append(r)
                 outs["frozen_steps"][t, ep] += int(model.frozen[s])
                 outs["returns"][t, ep] += r
                 outs["discounted_returns"][t, ep] += discount * r
@@ -724,6 +768,7 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                     mu2 = mu(s2)
                     if uniform(rng, t) < b2:
                         w2 = sample_probs(rng, t, mu2)
+                        initiated[k] = w2  # the next step, k, starts with an initiation (re-picking w counts)
                     outs["option_switches"][t, ep] += int(w2 != w)
                     a2 = sample_probs(rng, t, pi(s2, w2))
                     v2 = float(state_value(mode, mu2, q_omega[s2]))
@@ -802,6 +847,24 @@ def train_reference(config: Config, env: str | TabularModel = DEFAULT_ENV, **env
                 psi[o] = budget.dual_step(
                     psi[o], std_hat, budget.kernel_budget(config), config.lr_psi, config.psi_max
                 )
+            # Per-option budgets: the return after each initiation, discounted from its step, into its option's
+            # moments in step order; then one step of psi_w for each option initiated in the episode.
+            length = len(rewards)
+            following, later = [0.0] * length, 0.0
+            for j in reversed(range(length)):
+                later = rewards[j] + gamma * later
+                following[j] = later
+            for o in range(W):
+                samples = [following[j] for j in sorted(initiated) if j < length and initiated[j] == o]
+                for sample in samples:
+                    budget.running_std(option_moments[o], sample, config.spread_rate)
+                if samples:
+                    std_o = budget.moments_std(option_moments[o])
+                    psi[o] = budget.dual_step(psi[o], std_o, option_budgets[o], config.lr_psi, config.psi_max)
+                outs["option_std_trace"][t, min(ep, outs["option_std_trace"].shape[1] - 1), o] = (
+                    budget.moments_std(option_moments[o])
+                )
+            outs["option_psi_trace"][t, min(ep, outs["option_psi_trace"].shape[1] - 1)] = psi
             outs["psi_trace"][t, ep] = sum(float(p) for p in psi) / W  # in the kernel's order of addition
             outs["return_std_trace"][t, ep] = std_hat
     return _result(config, model, tables, outs, steps, time.perf_counter() - started, psi_all)
