@@ -10,7 +10,7 @@ def budget_traces(
     x_label: str = "episode", std_label: str = "running std of G",
 ):  # fmt: skip
     """Two panels over episodes (or over ``x``, labelled ``x_label``): every trial's psi ``[trials, episodes]``
-    (thin lines, the mean thick) and its running std of the return ``return_std [trials, episodes]`` (named
+    (thin lines, the median thick) and its running std of the return ``return_std [trials, episodes]`` (named
     ``std_label``) with the budget as a dashed line. ``axes`` is a pair of matplotlib axes (made when None);
     returns it."""
     import matplotlib.pyplot as plt
@@ -27,14 +27,26 @@ def budget_traces(
     ):
         for trial in values:
             ax.plot(shown, trial[::step], color="tab:blue", alpha=0.15, linewidth=0.7)
-        finite = np.isfinite(values)  # a deep trial has no spread estimate before its first episodes end
-        counts = finite.sum(axis=0)
-        mean = np.where(counts > 0, np.where(finite, values, 0.0).sum(axis=0) / np.maximum(counts, 1), np.nan)
-        ax.plot(shown, mean[::step], color="tab:blue", linewidth=2.0, label="mean over trials")
+        ax.plot(shown, _median(values)[::step], color="tab:blue", linewidth=2.0, label="median over trials")
         ax.set_xlabel(x_label)
+        if x is not None:  # environment steps: 50k, 1M
+            from matplotlib.ticker import EngFormatter
+
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.set_ylabel(label)
     axes[1].axhline(budget, color="tab:red", linestyle="--", label=f"budget B = {budget:g}")
     axes[1].legend(loc="upper right")
-    axes[0].set_title(f"{title}: psi of each trial" if title else "psi of each trial")
-    axes[1].set_title("spread estimate against the budget")
+    axes[0].set_title(f"{title}\npsi of each trial" if title else "psi of each trial", fontsize=10)
+    axes[1].set_title("\nspread estimate against the budget", fontsize=10)
     return axes
+
+
+def _median(values: np.ndarray) -> np.ndarray:
+    """The median over trials (axis 0) of the finite values; NaN where none is (a deep trial has no spread estimate
+    before its first episodes end). The median, not the mean: one trial stuck far from the others does not drag it."""
+    out = np.full(values.shape[1], np.nan)
+    for j in range(values.shape[1]):
+        column = values[:, j][np.isfinite(values[:, j])]
+        if column.size:
+            out[j] = float(np.median(column))
+    return out

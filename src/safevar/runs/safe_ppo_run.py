@@ -84,6 +84,8 @@ def write_outputs(
 def _objective_label(config: Any) -> str:
     if config.objective == "mvpi":
         return f"MVPI, mv_lambda = {config.mv_lambda:g}"
+    if deep_family.budget_of(config):
+        return f"psi starts at {config.psi:g}"
     return f"psi = {config.psi:g}"
 
 
