@@ -357,3 +357,24 @@ def test_the_shares_per_option_are_the_exact_evaluators_not_the_running_estimate
         np.testing.assert_array_equal(stds[t], again)
     assert fields["option_budget_met_share"] == [1.0, 1.0, 1.0, None] and fields["budget_met_share"] == 1.0
     assert fields["option_std_estimate_final_per_trial"] == [[1000.0] * 4] * 2
+
+
+def test_report_gives_each_budgeted_points_exact_share_as_the_summary_does(tmp_path):
+    from safevar import cli, report
+    from safevar.io import read_json
+
+    out = tmp_path / "run"
+    argv = ["train", "safe-oc", "--preset", "frontier", "--std-budget", "22.5", "--trials", "6", "--episodes", "300",
+            "--out", str(out), "--quiet"]  # fmt: skip
+    assert cli.main(argv) == 0
+    report.write_report([out], out)
+    text = (out / "report.md").read_text()
+    rows = [
+        line for line in text.splitlines() if line.startswith("| psi") and "exact std of the final" in line
+    ]
+    entries = read_json(out / "summary.json")["runs"]
+    assert len(rows) == len(entries) >= 1
+    for row, entry in zip(rows, entries, strict=True):
+        stds = np.asarray(entry["exact_start_return_std_per_trial"])
+        assert f"| {np.mean(stds <= 22.5):.0%} [" in row  # the exact share, as summary.json counts it
+        assert f"| {entry['budget_met_share']:.0%} [" in row

@@ -324,12 +324,18 @@ def read_tabular_points(
     if found is None:
         return None
     record, configs, values, arrays = found
+    from safevar.tabular import budget
+
     model = model_for(record["env"], record["env_kwargs"])
+    summary = out / "summary.json"
+    entries = read_json(summary).get("runs", []) if summary.is_file() else []
     points = []
     for index, (config_dict, point_values) in enumerate(zip(configs, values, strict=True)):
         config = config_from_dict(config_cls, config_dict)
         rollouts = sample(model, arrays, index, config, record["test_episodes"])
         job = {"result.discounted_returns": arrays["discounted_returns"][index]}
+        if budget.budgeted(config) and index < len(entries):  # the budget's exact figures, from the summary
+            job.update(budget.report_arrays(entries[index], config))
         if np.array_equal(rollouts.visits, arrays["test_visits"][index]):
             job["rollouts.discounted_returns"] = rollouts.discounted_returns
         points.append(Point(index, config, point_values, [job]))

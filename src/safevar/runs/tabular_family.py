@@ -177,6 +177,10 @@ class TabularFamily:
             **pack(rollouts, "rollouts."),
             "seconds": np.array(result.seconds),
         }
+        if budget.budgeted(
+            config
+        ):  # what safevar report's budget table reads: each trial's exact std against B
+            arrays.update(budget.report_arrays(self.hooks.summarise(result, rollouts), config))
         return arrays, {}
 
     def load_point(self, point: Point, model: TabularModel) -> tuple[Any, Rollouts]:
@@ -243,6 +247,20 @@ class TabularFamily:
         )  # fmt: skip
 
 
+def _report_budget(arrays: dict) -> Any:
+    from safevar.runs.algorithms import BudgetData
+
+    if "budget.budget" not in arrays:
+        return None
+    budgets, measured = arrays["budget.budget"], arrays["budget.measured"]
+    if budgets.size > 1:  # per option: only the options with a budget count
+        keep = budgets > 0
+        budgets, measured = budgets[keep], measured[:, keep]
+    return BudgetData(budgets, measured, "exact std of the final policy's discounted return (G)"
+                      + (" after each option's initiations" if arrays["budget.budget"].size > 1 else ""),
+                      budget.TOLERANCE, arrays["budget.psi_final"], arrays["budget.capped"])  # fmt: skip
+
+
 def report_data(point: Point) -> ReportData:
     """Discounted return per episode; final score: the mean over the last 100 episodes of each trial; the test
     rollouts' discounted returns where the point has them."""
@@ -250,7 +268,8 @@ def report_data(point: Point) -> ReportData:
     curves = arrays["result.discounted_returns"]
     return ReportData(curves=curves, final=last_window(curves).mean(axis=1), x=np.arange(1, curves.shape[1] + 1),
                       x_label="episode", y_label="discounted return", spread=last_window(curves),
-                      rollouts=arrays.get("rollouts.discounted_returns"))  # fmt: skip
+                      rollouts=arrays.get("rollouts.discounted_returns"),
+                      budget=_report_budget(arrays))  # fmt: skip
 
 
 def point_labels(points: list[Point]) -> list[tuple[str, str]] | None:

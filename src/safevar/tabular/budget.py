@@ -339,3 +339,24 @@ def option_budget_summary(config: Any, exact_option_stds, psi_final, option_std_
         "psi_at_cap_trials": int(at_cap.sum()),
         "option_std_estimate_final_per_trial": np.asarray(option_std_final, dtype=float).tolist(),
     }
+
+
+def report_arrays(entry: dict, config: Any) -> dict[str, np.ndarray]:
+    """A budgeted job's ``budget.*`` arrays, from its summary entry: the budgets ``[C]``, each trial's exact std of
+    what they constrain ``[trials, C]`` (the start return, or the return after each option's initiations), its final
+    psi ``[trials, W]`` and whether it reached psi_max ``[trials]``."""
+    per_option = "exact_option_return_std_per_trial" in entry
+    measured = np.asarray(
+        entry["exact_option_return_std_per_trial"]
+        if per_option
+        else entry["exact_start_return_std_per_trial"],
+        dtype=float,
+    )
+    budgets = np.atleast_1d(np.asarray(config.std_budget, dtype=float))
+    psi = np.asarray(entry["psi_final_per_trial"], dtype=float).reshape(measured.shape[0], -1)
+    return {
+        "budget.budget": budgets,
+        "budget.measured": measured.reshape(measured.shape[0], -1),
+        "budget.psi_final": psi,
+        "budget.capped": np.isclose(psi, config.psi_max).any(axis=1),
+    }
