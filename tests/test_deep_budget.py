@@ -214,3 +214,88 @@ def test_initiations_give_the_raw_return_from_each_initiation_to_the_end_of_its_
     other = budget.Initiations(1, 2, 2)
     other.load(0, saved)
     assert other.open == tracker.open
+
+
+# --------------------------------------------------------------------------------------------- deep Safe OC
+def _oc_config(**changes):
+    from safevar.deep import safe_oc
+
+    return tiny(safe_oc.Config, **{"env": "Pendulum-v1", "options": 2, "max_episode_steps": 20, **changes})
+
+
+def test_deep_oc_one_budget_is_the_dual_ascent_on_its_episode_returns_for_every_option():
+    from safevar.deep import safe_oc
+
+    config = _oc_config(psi=(0.1, 0.3), std_budget=5.0, lr_psi=0.05)
+    result = safe_oc.train(config)
+    m = budget.Multipliers([config], np.array([[0.1, 0.3]]))
+    expected = []
+    for returns in _iteration_returns(result):
+        m.step(0, [list(returns)])
+        expected.append(m.psi[0].copy())
+    assert np.array_equal(
+        result.metrics["psi"], [e[0] for e in expected]
+    )  # option 0's column is the one logged
+    assert expected[-1][1] - expected[-1][0] == pytest.approx(
+        0.2
+    )  # both moved by the same steps (none clipped)
+
+
+def test_deep_oc_budget_per_option_samples_the_returns_after_initiations(monkeypatch):
+    from safevar.deep import safe_oc
+
+    # terminations all but frozen (beta 1e-4, not learned): one initiation per episode, at its start, so the
+    # samples of every iteration are exactly its finished episodes' returns, split by the option drawn
+    config = _oc_config(std_budget=(5.0, 50.0), initial_beta=1e-4, termination_learning_rate=0.0)
+    seen = []
+    original = budget.step_all
+
+    def recording(multipliers, returns):
+        seen.append([[list(r) for r in trial] for trial in returns])
+        return original(multipliers, returns)
+
+    monkeypatch.setattr(budget, "step_all", recording)
+    result = safe_oc.train(config)
+    for samples, finished in zip(seen, _iteration_returns(result), strict=True):
+        assert sorted(samples[0][0] + samples[0][1]) == pytest.approx(sorted(finished), abs=1e-9)
+    assert all(len(s[0][0]) for s in seen[1:]) and all(len(s[0][1]) for s in seen[1:])  # both options drawn
+    assert list(result.metrics)[-6:] == list(budget.metric_names(2))
+
+
+def test_deep_oc_budget_per_option_resumes_to_the_same_numbers(tmp_path):
+    from safevar.deep import safe_oc
+
+    configs = [_oc_config(std_budget=(5.0, 50.0), lr_psi=0.05, max_episode_steps=50, seed=s) for s in (1, 2)]
+    whole = safe_oc.train_batch(configs)
+    dirs = [tmp_path / f"trial-{k}" for k in range(2)]
+    safe_oc.train_batch(configs, run_dirs=dirs, max_iterations=2)  # killed mid-episode (50-step episodes)
+    assert safe_oc.load_checkpoint(dirs[0] / safe_oc.CHECKPOINT_NAME)["initiations"].shape[0] > 0
+    for a, b in zip(whole, safe_oc.train_batch(configs, run_dirs=dirs, resume=True), strict=True):
+        assert_same_run(a, b)
+
+
+def test_deep_oc_refuses_a_wrong_number_of_budgets():
+    with pytest.raises(ValueError, match="one value per option"):
+        _oc_config(std_budget=(1.0, 2.0, 3.0))
+
+
+def test_deep_oc_every_draw_of_mu_is_an_initiation_whose_sample_comes_at_its_episode_end(
+    monkeypatch, tmp_path
+):
+    from safevar.deep import safe_oc
+
+    config = _oc_config(std_budget=(5.0, 50.0))  # live terminations (beta 0.5): many initiations an episode
+    counts = []
+    original = budget.step_all
+
+    def counting(multipliers, returns):
+        counts.append(sum(len(r) for r in returns[0]))
+        return original(multipliers, returns)
+
+    monkeypatch.setattr(budget, "step_all", counting)
+    result = safe_oc.train(config, run_dir=tmp_path / "run")
+    rows = config.num_envs * config.num_steps
+    draws = int(np.round(rows / result.metrics["mean_option_duration"]).sum())  # activations: starts + fired
+    still_open = safe_oc.load_checkpoint(tmp_path / "run" / safe_oc.CHECKPOINT_NAME)["initiations"].shape[0]
+    assert sum(counts) + still_open == draws
+    assert sum(counts) > 2 * len(result.episode_returns)  # more than the episode starts alone

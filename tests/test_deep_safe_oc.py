@@ -144,7 +144,7 @@ def random_batch(
         q_targets=torch.randn(1, rows, generator=gen), sigma_targets=torch.rand(1, rows, generator=gen),
         termination=torch.randn(1, rows, generator=gen) * carried,
         option=torch.randn(1, rows, W, generator=gen),
-        option_weight=torch.where(carried, torch.rand(1, rows, generator=gen), 1.0),
+        option_weight=torch.where(carried, torch.rand(1, rows, generator=gen), 1.0), carried=carried,
     )  # fmt: skip
 
 

@@ -60,17 +60,29 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
 * terminations (eq. 6): at every state ``s_t`` that the option ``w = w_{t-1}`` entered (not at episode starts),
   the loss ``beta(s_t, w) (A_Q(s_t, w) - psi_w A_sigma(s_t, w) + deliberation_cost)``, with ``A_Q = Q(s, w) - V(s)``
   and ``A_sigma = sigma(s, w) - sigma_V(s)`` from the rollout's critics: its gradient is eq. 6's ``-grad beta (A_Q -
-  psi A_sigma)``; the deliberation cost (Harb et al. 2018) is a margin in this gradient only (rewards are not
-  charged);
+  psi A_sigma)``; the deliberation cost (Harb et al. 2018) is a margin in this gradient, and with
+  ``deliberation_reward`` also a reward cost: each fired termination of the running option (whatever mu then
+  draws, the same option included: the cost is that of consulting mu, and eq. 6's margin is the gradient of its
+  expectation ``cost * beta``; episode starts are not charged) subtracts ``deliberation_cost`` from the reward of
+  the step that entered the state, in normalised-reward units, as PPOC subtracts it at each termination
+  (:func:`switch_costs`; the raw returns, the score and the return normaliser never see it);
 * policy over options (eq. 7): the loss ``-c(s_t) sum_w' mu(w' | s_t) (X(s_t, w') - sum_v mu_old(v | s_t) X(s_t,
   v))`` with ``X = Q - psi_w' sigma`` (the all-options form; the baseline does not change the gradient),
   ``c = beta(s_t, w_{t-1})`` where the running option may terminate and ``c = 1`` at an episode start (where mu is
-  always consulted); with ``norm_adv`` the advantages ``X - baseline`` are divided by their per-minibatch std;
-  plus ``option_ent_coef`` times the entropy of ``mu`` (default 0.1, PPOC's weight; measured at 0.01 on Four Rooms
+  always consulted); with ``norm_adv`` (and ``norm_option_adv``, on by default) the advantages ``X - baseline``
+  are divided by their per-minibatch std, so that mu is pushed as hard by a value gap of 0.001 as by one of 10;
+  ``norm_option_adv=false`` leaves them in normalised-reward units;
+  plus ``option_ent_coef`` times an entropy: of ``mu`` (``option_entropy="mu"``, PPOC's), or of DAC's high policy
+  ``(1 - c) onehot(w_{t-1}) + c mu`` (``"combined"``, Zhang and Whiteson 2019; its gradient also reaches the
+  terminations), with ``c`` as above (default 0.1, PPOC's weight; measured at 0.01 on Four Rooms
   one-hot, ``benchmarks/deep_safe_oc_four_rooms.py``: mu's entropy fell from 1.39 to 0.29 in 20k steps, and in one
   of four psi = 0.5 trials one option took every step and the agent stopped reaching the goal; at 0.1 that trial
   learned, 20.8 steps an episode, as did a psi = 0 trial beside it);
 * critics: ``Q`` as PPO's value loss (clipped with ``clip_vloss``), sigma a plain squared error.
+
+Initialisation: the mu and termination heads are orthogonal with gain 0.01 (biases 0 and ``logit(initial_beta)``),
+so mu starts uniform to 4 digits (its entropy is ln W at the first iteration); ``option_head_scale`` sets that
+gain (DAC's 1e-3).
 
 ``psi`` is one number or one value per option (``psi_w``, the paper's future work): ``psi_w`` weighs sigma
 wherever option ``w``'s own value enters (its intra-option advantage, its termination, its ``X`` in eq. 7).
@@ -95,8 +107,11 @@ resume).
 Diagnostics per iteration (``metrics.csv``, TensorBoard): each option's share of the steps (``usage_option_<w>``),
 the mean option duration (steps per option activation; an activation is an episode start or a fired termination),
 each option's mean termination probability at the states it entered (``beta_option_<w>``), the rate at which
-terminations fired, the entropy of mu. A warning is logged (logger ``safevar``, once per trial and kind) when one
-option takes over 95% of an iteration's steps or the mean termination probability is below 0.01 or above 0.99.
+terminations fired, the entropy of mu, and how different the options' action distributions are at the same states
+(``option_action_divergence``, :func:`action_divergence`: the mean over the rollout's states and option pairs of
+the symmetric KL between the options' Gaussians, or the total variation between their softmaxes for a Discrete
+space; NaN with one option). A warning is logged (logger ``safevar``, once per trial and kind) when one option
+takes 95% or more of an iteration's steps or the mean termination probability is below 0.01 or above 0.99.
 """
 
 from __future__ import annotations
@@ -114,7 +129,7 @@ import torch
 from torch import nn
 
 from safevar.config import arg, check, config_from_dict
-from safevar.deep import batch, ppo, torsos
+from safevar.deep import batch, budget, ppo, torsos
 from safevar.deep import checkpoint as ckpt_io
 from safevar.deep import envs as deep_envs
 from safevar.deep.checkpoint import CHECKPOINT_NAME
@@ -136,6 +151,7 @@ __all__ = [
     "Config",
     "Networks",
     "Result",
+    "action_divergence",
     "evaluate",
     "load_checkpoint",
     "make_torso",
@@ -145,6 +161,7 @@ __all__ = [
     "option_advantages",
     "option_targets",
     "policy_from_checkpoint",
+    "switch_costs",
     "tabular_options",
     "torso_kind",
     "train",
@@ -155,8 +172,10 @@ CHECKPOINT_FORMAT = "safevar.deep_safe_oc"
 CHECKPOINT_VERSION = 1
 SCORE_WINDOW = batch.SCORE_WINDOW  # the score is the mean return of the last 100 training episodes
 TORSOS = torsos.TORSO_KINDS  # ("mlp", "minatar", "nature"); "auto" picks one by torso_kind
-USAGE_WARNING = 0.95  # one option above this share of an iteration's steps is logged
+USAGE_WARNING = 0.95  # one option with this share or more of an iteration's steps is logged
 BETA_SATURATION = 0.01  # mean termination probability below this or above 1 minus it is logged
+OPTION_ENTROPIES = ("mu", "combined")  # what option_ent_coef's bonus is the entropy of
+DEFAULT_HEAD_GAIN = 0.01  # the mu and termination heads' orthogonal gain when option_head_scale is 0
 
 log = logging.getLogger("safevar")
 
@@ -175,6 +194,13 @@ class Config(ppo.PPOConfig):
     psi: float | tuple[float, ...] = arg(
         0.0, "variance penalty psi >= 0: one number, or one value per option (psi_w weighs option w's sigma)"
     )
+    std_budget: float | tuple[float, ...] | None = arg(
+        None,
+        "std budget on the raw undiscounted return (safevar.deep.budget): one number B for the episode return "
+        "(every psi_w moves by its own projected step from the same estimate), or one per option, B_w on the "
+        "return from each initiation of option w to the end of its episode (psi_w moves on its own); psi starts "
+        "at --psi; unset or 0: a fixed psi",
+    )
     norm_obs: bool | None = arg(
         None,
         "normalise observations with running statistics (saved in the checkpoint); unset: on under the mlp "
@@ -191,9 +217,32 @@ class Config(ppo.PPOConfig):
         0.1, "entropy bonus of the policy over options mu (PPOC's 0.1; at 0.01 mu collapsed onto one option)"
     )
     deliberation_cost: float = arg(
-        0.0, "deliberation cost >= 0: a margin in the termination gradient (eq. 6)"
+        0.0,
+        "deliberation cost eta >= 0 (Harb et al. 2018): a margin in the termination gradient (eq. 6); with "
+        "deliberation_reward also charged as a reward cost on each fired termination",
+    )
+    deliberation_reward: bool = arg(
+        False,
+        "also charge deliberation_cost as a reward cost (normalised-reward units) on each fired termination of the "
+        "running option, whatever mu then draws (Harb et al. 2018's reward penalty; PPOC subtracts it from the "
+        "reward at each termination); false: the margin only",
+    )
+    norm_option_adv: bool = arg(
+        True,
+        "with norm_adv, divide eq. 7's option advantages X - baseline by their per-minibatch std (a scale-free "
+        "push on mu however small the options' value gaps); false: raw, in normalised-reward units",
     )
     initial_beta: float = arg(0.5, "termination probability at initialisation, in (0, 1)")
+    option_head_scale: float = arg(
+        0.0,
+        "orthogonal gain of the mu and termination heads' weights (biases: 0 and logit(initial_beta)); DAC's "
+        "1e-3 starts mu uniform and beta at initial_beta everywhere; 0 keeps the default gain 0.01",
+    )
+    option_entropy: str = arg(
+        "mu",
+        "what option_ent_coef's entropy bonus is taken of: mu (PPOC's) or combined, DAC's high policy "
+        "(1 - beta(s, w_prev)) onehot(w_prev) + beta(s, w_prev) mu (mu alone at episode starts)",
+    )
     shared_torso: bool = arg(False, "one torso under every head; false: Q and sigma have torsos of their own")
     learn_options: bool = arg(
         True, "train the option heads; false holds the initial options fixed and trains only the critics"
@@ -228,8 +277,21 @@ class Config(ppo.PPOConfig):
             check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
         check(0 < self.initial_beta < 1, f"initial_beta must be in (0, 1), got {self.initial_beta}")
         check(
+            not self.deliberation_reward or self.deliberation_cost > 0,
+            "deliberation_reward=true charges deliberation_cost, which is 0: set deliberation_cost > 0",
+        )
+        check(
+            math.isfinite(self.option_head_scale) and self.option_head_scale >= 0,
+            f"option_head_scale must be a finite number >= 0, got {self.option_head_scale}",
+        )
+        check(
+            self.option_entropy in OPTION_ENTROPIES,
+            f"option_entropy must be one of {', '.join(OPTION_ENTROPIES)}, got {self.option_entropy!r}",
+        )
+        check(
             self.variance_critic or not any(psi), "psi > 0 needs the variance critic (variance_critic=true)"
         )
+        budget.check_config(self, columns=self.options)
 
     @property
     def psi_per_option(self) -> np.ndarray:
@@ -256,6 +318,7 @@ def metric_names(options: int) -> tuple[str, ...]:
         "steps_per_second",
         *(f"usage_option_{w}" for w in range(options)),
         *(f"beta_option_{w}" for w in range(options)),
+        "option_action_divergence",  # the options' action distributions apart at the same states (NaN for 1)
     )
 
 
@@ -353,7 +416,7 @@ class Agent(nn.Module):
         self.intra = _head(generators, features, W * n_actions, 0.01)
         if continuous:
             self.actor_logstd = nn.Parameter(torch.zeros(len(generators), W, n_actions))
-        self.mu = _head(generators, features, W, 0.01)
+        self.mu = _head(generators, features, W, config.option_head_scale or DEFAULT_HEAD_GAIN)
         self.critic_torso = None if config.shared_torso else make_torso(kind, generators, obs_shape, hidden)
         self.q_head = _head(generators, features, W, 1.0)
 
@@ -391,10 +454,15 @@ class Termination(nn.Module):
     """``beta(s, w) = sigmoid(head(features))``, initialised near ``initial_beta`` everywhere."""
 
     def __init__(
-        self, generators: Sequence[torch.Generator], features: int, options: int, initial_beta: float
+        self,
+        generators: Sequence[torch.Generator],
+        features: int,
+        options: int,
+        initial_beta: float,
+        gain: float = DEFAULT_HEAD_GAIN,
     ) -> None:
         super().__init__()
-        self.head = _head(generators, features, options, 0.01)
+        self.head = _head(generators, features, options, gain)
         with torch.no_grad():
             self.head.bias.fill_(math.log(initial_beta / (1.0 - initial_beta)))
 
@@ -428,7 +496,10 @@ class Networks:
         n_actions = int(np.prod(action_space.shape)) if continuous else int(action_space.n)
         self.agent = Agent(config, generators, obs_shape, n_actions, continuous)
         features = self.agent.torso.features
-        self.termination = Termination(generators, features, config.options, config.initial_beta)
+        self.termination = Termination(
+            generators, features, config.options, config.initial_beta,
+            config.option_head_scale or DEFAULT_HEAD_GAIN,
+        )  # fmt: skip
         # Built last, so that it never changes the others' initialisation.
         self.sigma = (
             VarianceCritic(config, generators, obs_shape, features) if config.variance_critic else None
@@ -554,6 +625,26 @@ def option_targets(
     }
 
 
+def switch_costs(
+    fired: np.ndarray, beta_next: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, cost: float
+) -> np.ndarray:
+    """The deliberation cost charged to each step's reward, ``[T, ...]`` (``deliberation_reward``).
+
+    A switch is a fired termination of the running option (the option may then be drawn again: the cost is that
+    of consulting mu, Harb et al. 2018, and its expectation ``cost * beta`` is what eq. 6's margin is the gradient
+    of); episode starts are not charged. A termination that fires at ``s_{t+1}`` is charged to ``r_t``, the step
+    that entered it, so that ``Q(s_t, w_t)`` is Harb et al.'s value with ``U(s', w) = (1 - beta) Q(s', w) +
+    beta (V(s') - cost)``. ``fired[t]``: the termination fired at ``s_t``; ``beta_next[t] = beta(s_{t+1}, w_t)``
+    (at a truncation, at the final observation). Where the draw at ``s_{t+1}`` is not in the rollout (its last
+    step, a truncated step) the expected cost ``cost * beta_next`` is charged; a terminal step is charged 0.
+    """
+    charged = np.empty_like(beta_next)
+    charged[:-1] = fired[1:]
+    charged[-1] = beta_next[-1]
+    charged = np.where(truncated, beta_next, charged)
+    return cost * np.where(terminated, 0.0, charged)
+
+
 # --------------------------------------------------------------------------------------------------- training
 def train(config: Config, *, run_dir: str | Path | None = None, **options: Any) -> Result:
     """Train one trial (a batch of one); with ``run_dir``, write its folder. ``options`` as :func:`train_batch`'s
@@ -584,11 +675,18 @@ class _Trials(batch.Trials):
 
     def __init__(self, configs: list[Config], obs_shape: tuple[int, ...], action_space: gym.Space) -> None:
         config = configs[0]
-        super().__init__(configs, obs_shape, normalises_obs(config, obs_shape), metric_names(config.options))
+        budgets = budget.budgets(config)
+        names = metric_names(config.options) + (budget.metric_names(len(budgets)) if budgets else ())
+        super().__init__(configs, obs_shape, normalises_obs(config, obs_shape), names)
         self.w = config.options
         self.nets = Networks(config, [c.seed for c in configs], obs_shape, action_space)
         self.optimizer = BatchedAdam(self.nets.buffers, eps=1e-5)
         self.psi = np.stack([c.psi_per_option for c in configs])  # [K, W]
+        # With a std budget each trial's psi_w are its own multipliers, moved after each update (safevar.deep.budget);
+        # with one budget per option, the returns after each option's initiations are tracked per env.
+        self.multipliers = budget.Multipliers(configs, self.psi) if budgets else None
+        per_option = len(budgets) > 1
+        self.initiations = budget.Initiations(self.k, self.e, self.w) if per_option else None
         self.option = np.zeros((self.k, self.e), np.int64)  # the option that entered the current state
         self.new_episode = np.ones((self.k, self.e), bool)  # the current state starts an episode
         self.warned: list[set[str]] = [set() for _ in configs]
@@ -597,12 +695,26 @@ class _Trials(batch.Trials):
         return {"networks": self.nets.trial_state(k), "optimizer": self.optimizer.trial_state(k)}
 
     def save_records(self, k: int) -> dict[str, Any]:
-        return {"warned": sorted(self.warned[k])}
+        records: dict[str, Any] = {"warned": sorted(self.warned[k])}
+        if self.multipliers is not None:
+            records["budget"] = self.multipliers.save(k)
+        if self.initiations is not None:
+            records["initiations"] = self.initiations.save(k)
+        return records
 
     def load(self, k: int, ckpt: dict[str, Any]) -> None:
+        metrics = ckpt["metrics"]
+        if metrics.shape[1] < len(self.metric_names):  # written before option_action_divergence: NaN there
+            pad = torch.full((metrics.shape[0], len(self.metric_names) - metrics.shape[1]), math.nan)
+            ckpt["metrics"] = torch.cat([metrics, pad.to(metrics.dtype)], 1)
         self.nets.load_trial_state(k, ckpt["networks"])
         self.optimizer.load_trial_state(k, ckpt["optimizer"])
         self.warned[k] = set(ckpt["warned"])
+        if self.multipliers is not None:
+            self.multipliers.load(k, ckpt["budget"])
+            self.psi[k] = self.multipliers.psi[k]
+        if self.initiations is not None:
+            self.initiations.load(k, ckpt["initiations"])
 
     def parameters(self, k: int) -> dict[str, torch.Tensor]:
         return {f"{net}.{n}": t for net, state in self.nets.trial_state(k).items() for n, t in state.items()}
@@ -610,6 +722,8 @@ class _Trials(batch.Trials):
     def restart_episodes(self, obs: np.ndarray) -> None:
         super().restart_episodes(obs)
         self.new_episode[:] = True  # fresh episodes draw fresh options
+        if self.initiations is not None:  # the episodes in progress are gone, and their initiations with them
+            self.initiations = budget.Initiations(self.k, self.e, self.w)
 
 
 class _Group(batch.TrialGroup):
@@ -632,6 +746,8 @@ class _Group(batch.TrialGroup):
 
     def observe(self, k: int, row: dict[str, float], stats: dict[str, np.ndarray]) -> None:
         _warn(self.state, k, row, float(stats["mean_beta"][k]))
+        config = self.state.configs[k]
+        budget.warn_capped(self.state, k, row, f"deep Safe OC (psi {config.psi}, seed {config.seed})")
 
     @staticmethod
     def read_checkpoint(path: Path) -> dict[str, Any]:
@@ -683,6 +799,9 @@ def _rollout(part: _Group) -> dict[str, Any]:
         "final_obs": np.zeros((k_trials, steps, n_envs, *obs_shape), np.float32),
         "finished": [[] for _ in range(k_trials)],
     }
+    tracker = state.initiations  # one std budget per option: the returns after each initiation
+    if tracker is not None:
+        out["after_initiation"] = tracker.fresh()
     if agent.continuous:
         std = np.exp(agent.actor_logstd.detach().numpy().astype(np.float64))  # [K, W, A]
         low, high = space.low.astype(np.float64), space.high.astype(np.float64)
@@ -712,8 +831,12 @@ def _rollout(part: _Group) -> dict[str, Any]:
             action = _sample(_softmax(chosen), u_action)
             env_action = action.reshape(-1)
         out["actions"][:, t] = action
+        if tracker is not None:  # mu was drawn where an episode started or a termination fired
+            tracker.initiate(state.new_episode | fired, option, state.episode_return)
         # counts the steps and episodes, scales the rewards, updates the observation statistics
         raw_next, reward, terminated, truncated, done, info = state.step(envs, env_action)
+        if tracker is not None:  # the episodes that end here, before their counters restart
+            tracker.end(done, state.episode_return, out["after_initiation"])
         if state.return_rms is not None:
             reward = state.normalise_reward(reward, done)
         out["rewards"][:, t] = reward
@@ -744,6 +867,7 @@ class Minibatch(NamedTuple):
     termination: torch.Tensor  # eq. 6's A_Q - psi A_sigma + xi at (s_t, w_{t-1}); 0 at episode starts
     option: torch.Tensor  # eq. 7's X - baseline, [K, B, W]
     option_weight: torch.Tensor  # beta(s_t, w_{t-1}), or 1 at an episode start
+    carried: torch.Tensor  # bool: s_t was entered by a running option (not an episode start)
 
 
 def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Tensor]:
@@ -770,12 +894,18 @@ def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Ten
     termination = (beta * mb.termination).mean(1)
     # Policy over options (eq. 7): the weight times sum_w' grad mu(w'|s) (X(s, w') - baseline).
     option_adv = mb.option
-    if config.norm_adv:
+    if config.norm_adv and config.norm_option_adv:
         option_adv = option_adv / (option_adv.flatten(1).std(1)[:, None, None] + 1e-8)
     logp_mu = heads.mu_logits.log_softmax(-1)
     mu = logp_mu.exp()
     option_policy = -(mb.option_weight * (mu * option_adv).sum(-1)).mean(1)
-    option_entropy = -(mu * logp_mu).sum(-1).mean(1)
+    if config.option_entropy == "combined":  # DAC: (1 - c) onehot(w_prev) + c mu, c = beta(s, w_prev) or 1
+        c = torch.where(mb.carried, beta, torch.ones_like(beta))[..., None]
+        onehot = nn.functional.one_hot(mb.previous, mu.shape[-1]).to(mu.dtype)
+        high = (1.0 - c) * onehot + c * mu
+        option_entropy = -(high * high.clamp_min(1e-30).log()).sum(-1).mean(1)
+    else:
+        option_entropy = -(mu * logp_mu).sum(-1).mean(1)
     total = config.vf_coef * value + variance
     if config.learn_options:  # (off: policy evaluation of fixed options, e.g. against the exact option model)
         total = total + policy + termination + option_policy
@@ -842,8 +972,16 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         u, u_sigma = np.where(truncated, f_u, u), np.where(truncated, f_u_sigma, u_sigma)
     pick = lambda x: np.take_along_axis(x, options[..., None], -1)[..., 0]  # noqa: E731
     psi_t = state.psi[np.arange(k_trials)[None, :, None], options]  # psi_{w_t}, [T, K, E]
+    terminated = rollout["terminated"].transpose(1, 0, 2)
+    rewards = rollout["rewards"].transpose(1, 0, 2)
+    if config.deliberation_reward:
+        beta_next = pick(beta_t[1:])  # beta(s_{t+1}, w_t); at a truncation, at the final observation
+        if final is not None:
+            beta_next = np.where(truncated, pick(time_major(final[2])), beta_next)
+        fired = rollout["fired"].transpose(1, 0, 2)
+        rewards = rewards - switch_costs(fired, beta_next, terminated, truncated, config.deliberation_cost)
     targets = option_advantages(
-        rollout["rewards"].transpose(1, 0, 2), rollout["terminated"].transpose(1, 0, 2), truncated,
+        rewards, terminated, truncated,
         pick(q_t[:-1]), u, pick(sigma_t[:-1]), u_sigma,
         gamma=config.gamma, gae_lambda=config.gae_lambda, variance_lambda=config.variance_lambda, psi=psi_t,
     )  # fmt: skip
@@ -866,6 +1004,7 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         q_targets=trial_major(targets["q_targets"]), sigma_targets=trial_major(targets["sigma_targets"]),
         termination=trial_major(heads_t["termination"]), option=trial_major(heads_t["option"]),
         option_weight=trial_major(heads_t["option_weight"]),
+        carried=torch.from_numpy(rollout["carried"].reshape(k_trials, rows)),
     )  # fmt: skip
     stats = _update(config, state, rollout["lrs"], data)
     explained = {
@@ -877,7 +1016,43 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         stats[name] = np.array([explained_variance(old[k], target[k]) for k in range(k_trials)])
     if nets.sigma is None:
         stats["explained_variance_sigma"][:] = np.nan
-    return {**stats, **option_diagnostics(rollout, beta_t[:-1], mu_t[:-1])}
+    log_std = nets.agent.actor_logstd.detach().numpy().astype(np.float64) if nets.agent.continuous else None
+    divergence = action_divergence(numpy64(heads.intra, rows), log_std)
+    if state.multipliers is not None:  # the budget's step, after the update: psi_w for the next iteration
+        per_trial = (
+            rollout["after_initiation"]
+            if state.initiations is not None
+            else [[returns] for returns in rollout["finished"]]
+        )
+        stats.update(budget.step_all(state.multipliers, per_trial))
+        state.psi[:] = state.multipliers.psi
+    return {
+        **stats,
+        **option_diagnostics(rollout, beta_t[:-1], mu_t[:-1]),
+        "option_action_divergence": divergence,
+    }
+
+
+def action_divergence(intra: np.ndarray, log_std: np.ndarray | None) -> np.ndarray:
+    """How far apart the options' action distributions are at the same states, per trial ``[K]`` (NaN for one
+    option): the mean over the states and the unordered option pairs ``(i, j)`` of, for Gaussians (``log_std
+    [K, W, A]``, ``intra [K, n, W, A]`` the means), the symmetric KL ``KL(pi_i || pi_j) + KL(pi_j || pi_i) =
+    sum_a [(s_i^2 + d^2) / (2 s_j^2) + (s_j^2 + d^2) / (2 s_i^2) - 1]`` with ``d = m_i - m_j`` (the policies
+    before the env's action clip); for a Discrete space (``log_std`` None, ``intra`` the logits) the total
+    variation ``0.5 sum_a |pi_i(a|s) - pi_j(a|s)|`` in [0, 1]."""
+    k, w = intra.shape[0], intra.shape[2]
+    if w < 2:
+        return np.full(k, np.nan)
+    i, j = np.triu_indices(w, 1)
+    if log_std is None:
+        probs = _softmax(intra)
+        apart = 0.5 * np.abs(probs[:, :, i] - probs[:, :, j]).sum(-1)  # [K, n, pairs]
+    else:
+        var = np.exp(2.0 * log_std)[:, None]  # [K, 1, W, A]
+        d2 = (intra[:, :, i] - intra[:, :, j]) ** 2
+        var_i, var_j = var[:, :, i], var[:, :, j]
+        apart = (0.5 * ((var_i + d2) / var_j + (var_j + d2) / var_i) - 1.0).sum(-1)
+    return apart.mean((1, 2))
 
 
 def option_diagnostics(rollout: dict[str, Any], beta: np.ndarray, mu: np.ndarray) -> dict[str, np.ndarray]:
@@ -922,7 +1097,7 @@ def _warn(state: _Trials, k: int, row: dict[str, float], mean_beta: float) -> No
     config = state.configs[k]
     usage = [row[f"usage_option_{w}"] for w in range(state.w)]
     where = f"deep Safe OC (psi {config.psi}, seed {config.seed}), iteration {state.iteration}"
-    if state.w > 1 and max(usage) > USAGE_WARNING and "usage" not in state.warned[k]:
+    if state.w > 1 and max(usage) >= USAGE_WARNING and "usage" not in state.warned[k]:
         state.warned[k].add("usage")
         log.warning("%s: option %d takes %.0f%% of the steps", where, int(np.argmax(usage)), 100 * max(usage))
     if math.isfinite(mean_beta) and not BETA_SATURATION <= mean_beta <= 1 - BETA_SATURATION:

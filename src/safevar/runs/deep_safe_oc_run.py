@@ -10,8 +10,20 @@ Layout of ``--out DIR`` (the deep family's, as Safe PPO's, plus the option-usage
         config.json  metrics.csv  episodes.csv  checkpoint.pt  tensorboard/
     DIR/.jobs/                        each job's state: done.json once finished
     DIR/summary.json                  per psi: mean and across-trial std of the final score, final option usage
+                                      (per trial, over the last 10% of training) and the count of live trials
     DIR/score.png  DIR/score_std.png  score vs steps with +-1 std bands; averaged across-trial std per psi
     DIR/option_usage.png              each option's share of the steps over training (mean over trials), per psi
+    DIR/options.png                   per trial (one panel each, never averaged): each option's share of the
+                                      steps and the mean option duration vs steps, one row per psi
+
+Option liveness (:func:`final_option_usage`). A trial's final usage is each option's share of the steps over the
+last 10% of its iterations (at least one) and its mean option duration then (steps per activation, pooled over
+those iterations: the harmonic mean of the iterations' durations, as each has the same steps); a trial is *live*
+when every option holds >= 10% of those steps and the duration is >= 5 steps. ``summary.json`` gives per psi
+``final_option_usage_per_trial`` (``[trials][options]``), ``final_option_duration_per_trial``,
+``final_option_divergence_per_trial`` (the mean of metrics.csv's ``option_action_divergence`` over the same
+iterations) and ``live_trials`` (of ``trials``); a run whose jobs finished before these columns existed has none
+of them. An average over trials hides a collapse (trials keep different options), hence per trial.
 
 On a Four Rooms env (one-hot or pixels, :mod:`.deep_oc_four_rooms`) each trial's final options are also evaluated
 exactly as tables on the tabular model and sampled on it, as the tabular Safe OC's (``summary.json``: per psi
@@ -31,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -60,13 +73,23 @@ def parse_psi(text: str) -> Psi:
     return values[0] if len(values) == 1 and "," not in text else values
 
 
+LIVE_SHARE = 0.10  # a live trial: every option holds at least this share of the final steps ...
+LIVE_DURATION = 5.0  # ... with a mean option duration of at least this many steps
+FINAL_FRACTION = 0.10  # the final usage is that of the last 10% of the iterations
+
+
 def job_arrays(
     job: JobSpec, config: Any, configs: list, paths: list[Path], length: int
 ) -> dict[str, np.ndarray]:
-    """Each trial's option usage per iteration; on Four Rooms the final options evaluated exactly and sampled
-    (:func:`.deep_oc_four_rooms.checkpoint_arrays`)."""
+    """Each trial's option usage, mean option duration and option-action divergence per iteration; on Four Rooms
+    the final options evaluated exactly and sampled (:func:`.deep_oc_four_rooms.checkpoint_arrays`)."""
     usage = [load_usage(path, config.options) for path in paths]
     arrays = {"option_usage": np.stack([u[:length] for u in usage])}  # [trials, iterations, options]
+    for key, column in (
+        ("option_duration", "mean_option_duration"),
+        ("option_divergence", "option_action_divergence"),
+    ):
+        arrays[key] = np.stack([load_column(path, column)[:length] for path in paths])  # [trials, iterations]
     rooms = deep_oc_four_rooms.four_rooms_env(config.env, config.max_episode_steps)
     if rooms is not None:
         arrays.update(deep_oc_four_rooms.checkpoint_arrays(paths, rooms, configs))
@@ -79,6 +102,38 @@ def load_usage(directory: Path, options: int) -> np.ndarray:
     return np.stack([metrics[:, header.index(f"usage_option_{w}")] for w in range(options)], axis=1)
 
 
+def load_column(directory: Path, name: str) -> np.ndarray:
+    """``[iterations]``: one column of ``metrics.csv`` (NaN throughout if the file has no such column)."""
+    header, metrics = read_table(directory / "metrics.csv")
+    return metrics[:, header.index(name)] if name in header else np.full(len(metrics), np.nan)
+
+
+def final_option_usage(
+    usage: np.ndarray,
+    duration: np.ndarray,
+    divergence: np.ndarray | None = None,
+    fraction: float = FINAL_FRACTION,
+) -> dict[str, Any]:
+    """Per trial, over the last ``fraction`` of the iterations (at least one): each option's share of the steps
+    ``[trials, W]`` (the mean of the iterations' shares), the mean option duration ``[trials]`` (the harmonic mean
+    of the iterations' durations: steps over activations, pooled), the mean divergence, and which trials are live
+    (every option >= :data:`LIVE_SHARE`, duration >= :data:`LIVE_DURATION`).
+
+    ``usage [trials, iterations, W]``, ``duration [trials, iterations]``, ``divergence [trials, iterations]``."""
+    iterations = usage.shape[1]
+    window = max(1, math.ceil(fraction * iterations))
+    share = usage[:, -window:].mean(1)
+    with np.errstate(divide="ignore"):
+        inverse = np.nan_to_num(1.0 / duration[:, -window:], nan=0.0)  # NaN: no activation in that iteration
+    total = inverse.sum(1)
+    pooled = np.where(total > 0, window / np.where(total > 0, total, 1.0), np.nan)
+    live = (share >= LIVE_SHARE).all(1) & (pooled >= LIVE_DURATION)
+    out = {"iterations": window, "share": share, "duration": pooled, "live": live}
+    if divergence is not None:
+        out["divergence"] = divergence[:, -window:].mean(1)
+    return out
+
+
 def write_outputs(
     out: Path, env: str, env_kwargs: dict, options: dict, points: list[Point], timing: bool
 ) -> dict:
@@ -88,21 +143,39 @@ def write_outputs(
     scalar = all(not isinstance(p.config.psi, tuple) for p in points) and all(
         set(p.values) <= {"psi"} for p in points
     )
-    per_psi, curves, usages = [], {}, {}
+    per_psi, curves, usages, lives = [], {}, {}, {}
     for point in points:
         steps, scores, entry = deep_family.score_entry(point)
         usage = np.concatenate([a["option_usage"][:, : scores.shape[1]] for a in point.arrays])
         key = point.config.psi if scalar else _label(point.values)
         curves[key], usages[_label(point.values)] = (steps, scores), (steps, usage)
         entry["final_option_usage"] = usage[:, -1].mean(0).tolist() if scores.shape[1] else []
+        if scores.shape[1] and all("option_duration" in a for a in point.arrays):
+            duration, divergence = (
+                np.concatenate([a[name][:, : scores.shape[1]] for a in point.arrays])
+                for name in ("option_duration", "option_divergence")
+            )
+            final = final_option_usage(usage, duration, divergence)
+            entry["final_option_usage_per_trial"] = final["share"].tolist()
+            entry["final_option_duration_per_trial"] = final["duration"].tolist()
+            entry["final_option_divergence_per_trial"] = final["divergence"].tolist()
+            entry["live_trials"] = int(final["live"].sum())
+            lives[_label(point.values)] = (steps, usage, duration)
         entry.update({k: v for k, v in point.values.items() if k != "psi"})
         entry.update(deep_oc_four_rooms.summary_fields(point))
+        entry.update(deep_family.budget_fields(point))
         per_psi.append(entry)
     summary = {
         "score": deep_family.SCORE_NOTE,
         "option_usage": "each option's share of the last iteration's steps, mean over trials",
         "psi": per_psi,
     }
+    if lives:
+        summary["option_liveness"] = (
+            f"per trial over the last {FINAL_FRACTION:.0%} of the iterations: each option's share of the steps, the "
+            f"mean option duration (steps per activation, pooled), the mean option_action_divergence; a trial is "
+            f"live when every option holds >= {LIVE_SHARE:.0%} with duration >= {LIVE_DURATION:g} steps"
+        )
     maps = all(deep_oc_four_rooms.has_maps(p.arrays[0]) for p in points)
     if maps:
         summary["exact"] = deep_oc_four_rooms.EXACT_NOTE
@@ -111,8 +184,14 @@ def write_outputs(
     labels = None if scalar else [_label(p.values) for p in points]
     save_figure(deep_family.std_axes(per_psi, env, labels=labels).figure, out / "score_std.png", dpi=100)
     save_figure(usage_figure(usages, env), out / "option_usage.png", dpi=100)
+    if lives:
+        save_figure(options_figure(lives, env), out / "options.png", dpi=100)
     if maps:
         deep_oc_four_rooms.draw(out, env, points)
+    starts = [f"psi starts at {psi_text(p.config.psi)}" for p in points]
+    deep_family.draw_budgets(
+        out, points, starts if scalar else [_label(p.values) for p in points], "Deep Safe OC", env
+    )
     return summary
 
 
@@ -149,6 +228,50 @@ def usage_figure(usages: dict[str, tuple[np.ndarray, np.ndarray]], env: str = ""
     return fig
 
 
+def options_axes(
+    steps: np.ndarray, usage: np.ndarray, duration: np.ndarray, title: str = "", ax: Any = None
+) -> Any:
+    """One trial: each option's share of the steps (stacked, left axis) and the mean option duration (black,
+    right axis, log scale, dotted at the live threshold) vs steps; ``usage [T, options]``, ``duration [T]``."""
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(3.2, 2.6))
+    ax.stackplot(steps, usage.T, labels=[f"option {w}" for w in range(usage.shape[1])], alpha=0.8)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("share of steps")
+    ax.set_title(title, fontsize="small")
+    right = ax.twinx()
+    right.plot(steps, duration, color="black", lw=1.0, label="mean duration")
+    right.axhline(LIVE_DURATION, color="black", ls=":", lw=0.8)
+    right.set_yscale("log")
+    finite = duration[np.isfinite(duration)]
+    right.set_ylim(1.0, max(10.0, 1.5 * float(finite.max())) if finite.size else 10.0)
+    right.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    right.set_ylabel("mean option duration (steps)")
+    return ax
+
+
+def options_figure(lives: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], env: str = "") -> Any:
+    """options.png: one row per psi, one panel per trial (:func:`options_axes`)."""
+    import matplotlib.pyplot as plt
+
+    columns = max(usage.shape[0] for _, usage, _ in lives.values())
+    fig, axes = plt.subplots(len(lives), columns, figsize=(3.4 * columns, 2.9 * len(lives)), squeeze=False)
+    for row, (label, (steps, usage, duration)) in zip(axes, lives.items(), strict=True):
+        for k, ax in enumerate(row):
+            if k >= usage.shape[0]:
+                ax.set_visible(False)
+                continue
+            options_axes(steps, usage[k], duration[k], f"{label}, trial {k}", ax)
+    axes[0][0].legend(loc="upper left", fontsize="x-small")
+    fig.suptitle(f"Option usage and duration per trial{' on ' + env if env else ''}", fontsize="medium")
+    fig.tight_layout()
+    return fig
+
+
 def report_data(point: Point) -> ReportData:
     """As Safe PPO's: the score per iteration; final: each trial's final score; on Four Rooms also the test
     episodes' discounted returns (the risk table) and the frozen shares and exact std per trial."""
@@ -169,8 +292,21 @@ def print_summary(summary: dict[str, Any]) -> None:
             f"{psi_text(row['psi']):>14} {row['trials']:>6d} {row['steps']:>9d} {row['final_score_mean']:>11.1f} "
             f"{row['final_score_std']:>9.1f} {row['averaged_across_trial_std']:>9.1f}  {usage}"
         )
+    for row in summary["psi"]:
+        if "live_trials" not in row:
+            continue
+        print(
+            f"psi {psi_text(row['psi'])}: {row['live_trials']} of {row['trials']} trials keep every option >= "
+            f"{LIVE_SHARE:.0%} of the final steps with durations >= {LIVE_DURATION:g}"
+        )
+        for k, (share, duration) in enumerate(
+            zip(row["final_option_usage_per_trial"], row["final_option_duration_per_trial"], strict=True)
+        ):
+            text = " ".join(f"{u:.2f}" for u in share)
+            print(f"  trial {k}: usage {text}, mean duration {duration:.1f}")
     for line in deep_oc_four_rooms.format_rows(summary):
         print(line)
+    deep_family.print_budgets(summary)
     sys.stdout.flush()
 
 

@@ -1,0 +1,293 @@
+"""Deep Safe Option-Critic, keeping options alive (issue 25): the option-action divergence against closed forms, the
+deliberation cost charged as a reward, DAC's initialisation and combined-policy entropy, the raw option advantages,
+and the per-trial liveness summary of the runner."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")  # the deep extra; without it these tests are skipped, not broken
+
+from deep_helpers import tiny  # noqa: E402 - after the importorskip
+from safevar.deep import safe_oc  # noqa: E402
+from safevar.deep.safe_oc import (  # noqa: E402
+    Config,
+    Minibatch,
+    Networks,
+    action_divergence,
+    losses,
+    switch_costs,
+    train,
+)
+from safevar.runs.deep_safe_oc_run import final_option_usage  # noqa: E402
+
+pytestmark = pytest.mark.deep
+
+TINY = tiny(Config, env="Pendulum-v1", options=2)
+BOX = gym.spaces.Box(-1.0, 1.0, (2,))
+
+
+# ------------------------------------------------------------------------------------------ the divergence
+def test_gaussian_divergence_is_the_symmetric_kl_by_hand_and_by_torch():
+    # one state, two options, one action dimension: N(0, 1) and N(1, 2^2)
+    # KL(0 || 1) = log 2 + (1 + 1) / 8 - 1/2, KL(1 || 0) = -log 2 + (4 + 1) / 2 - 1/2: 1.75 together
+    means = np.array([[[[0.0], [1.0]]]])  # [K, n, W, A]
+    log_std = np.log(np.array([[[1.0], [2.0]]]))  # [K, W, A]
+    np.testing.assert_allclose(action_divergence(means, log_std), [1.75], rtol=1e-12)
+    # three options, three action dimensions, five states, two trials: the mean over states and the 3 pairs
+    rng = np.random.default_rng(0)
+    means, log_std = rng.normal(size=(2, 5, 3, 3)), 0.3 * rng.normal(size=(2, 3, 3))
+    dist = torch.distributions
+    expected = np.zeros(2)
+    for k in range(2):
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            p = dist.Independent(
+                dist.Normal(torch.tensor(means[k, :, i]), torch.tensor(np.exp(log_std[k, i]))), 1
+            )
+            q = dist.Independent(
+                dist.Normal(torch.tensor(means[k, :, j]), torch.tensor(np.exp(log_std[k, j]))), 1
+            )
+            expected[k] += (dist.kl_divergence(p, q) + dist.kl_divergence(q, p)).mean().item() / 3
+    np.testing.assert_allclose(action_divergence(means, log_std), expected, rtol=1e-10)
+
+
+def test_discrete_divergence_is_the_total_variation():
+    # [0.5, 0.5] against [0.9, 0.1]: 0.4; identical options: 0; one option: NaN (no pair)
+    logits = np.log(np.array([[[[0.5, 0.5], [0.9, 0.1]], [[0.2, 0.8], [0.2, 0.8]]]]))  # [K=1, n=2, W=2, A=2]
+    np.testing.assert_allclose(action_divergence(logits, None), [0.2], rtol=1e-12)  # (0.4 + 0) / 2
+    assert np.isnan(action_divergence(logits[:, :, :1], None)).all()
+
+
+def test_divergence_is_a_metrics_column(tmp_path):
+    result = train(dataclasses.replace(TINY, total_steps=256))
+    divergence = result.metrics["option_action_divergence"]
+    assert divergence.shape == (2,) and np.all(np.isfinite(divergence)) and np.all(divergence > 0)
+
+
+# ------------------------------------------------------------------------------------- the switch's cost
+def test_switch_costs_charge_the_step_that_entered_the_fired_termination():
+    # one env, T = 6: fired at s_2 and s_4; step 3 truncated; step 5 (the last) is not terminal
+    fired = np.array([0, 0, 1, 0, 1, 0], bool)[:, None]
+    beta_next = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])[:, None]
+    terminated = np.zeros((6, 1), bool)
+    truncated = np.array([0, 0, 0, 1, 0, 0], bool)[:, None]
+    costs = switch_costs(fired, beta_next, terminated, truncated, 0.5)
+    # r_1 pays for s_2's termination, r_3 (truncated) the expected cost at its final observation, r_5 (the last
+    # step) the expected cost at s_6; r_4 nothing, although s_4 fired: that is r_3's
+    np.testing.assert_allclose(costs[:, 0], [0.0, 0.5, 0.0, 0.5 * 0.4, 0.0, 0.5 * 0.6])
+    terminated[5] = True  # a terminal step has no next state to terminate in
+    assert switch_costs(fired, beta_next, terminated, truncated, 0.5)[5, 0] == 0.0
+
+
+def _captured_rewards(monkeypatch, config):
+    """Train ``config`` one iteration; return the rollout's rewards, fired terminations and the rewards that
+    reached :func:`safe_oc.option_advantages`, all ``[T, E]`` of trial 0."""
+    seen: dict[str, np.ndarray] = {}
+    rollout, advantages = safe_oc._rollout, safe_oc.option_advantages
+
+    def spy_rollout(part):
+        out = rollout(part)
+        seen["rewards"], seen["fired"] = out["rewards"][0].copy(), out["fired"][0].copy()
+        return out
+
+    def spy_advantages(rewards, *args, **kwargs):
+        seen["charged"] = np.array(rewards)[:, 0]
+        return advantages(rewards, *args, **kwargs)
+
+    monkeypatch.setattr(safe_oc, "_rollout", spy_rollout)
+    monkeypatch.setattr(safe_oc, "option_advantages", spy_advantages)
+    train(
+        dataclasses.replace(config, total_steps=128, max_episode_steps=200)
+    )  # no episode ends in the rollout
+    return seen["rewards"], seen["fired"], seen["charged"]
+
+
+def test_deliberation_reward_is_charged_on_each_fired_termination(monkeypatch):
+    eta = 0.3
+    config = dataclasses.replace(TINY, deliberation_cost=eta, deliberation_reward=True)
+    rewards, fired, charged = _captured_rewards(monkeypatch, config)
+    assert fired[1:].any()
+    np.testing.assert_array_equal(charged[:-1], rewards[:-1] - eta * fired[1:])
+    expected_cost = rewards[-1] - charged[-1]  # eta beta(s_T, w_{T-1}), beta in (0, 1)
+    assert np.all((expected_cost > 0) & (expected_cost < eta))
+
+
+def test_the_margin_alone_charges_no_reward(monkeypatch):
+    rewards, _, charged = _captured_rewards(monkeypatch, dataclasses.replace(TINY, deliberation_cost=0.3))
+    np.testing.assert_array_equal(charged, rewards)
+
+
+# ---------------------------------------------------------------------------------- DAC's initialisation
+def test_option_head_scale_scales_mu_and_beta_heads_only():
+    default = Networks(TINY, [3], (3,), BOX)
+    dac = Networks(dataclasses.replace(TINY, option_head_scale=1e-3, initial_beta=0.3), [3], (3,), BOX)
+    # the same orthogonal draws at a tenth of the default gain 0.01
+    torch.testing.assert_close(dac.agent.mu.weight, 0.1 * default.agent.mu.weight)
+    torch.testing.assert_close(dac.termination.head.weight, 0.1 * default.termination.head.weight)
+    torch.testing.assert_close(
+        dac.termination.head.bias, torch.full_like(dac.termination.head.bias, np.log(0.3 / 0.7))
+    )
+    assert torch.equal(dac.agent.mu.bias, torch.zeros_like(dac.agent.mu.bias))
+    for name, param in default.agent.named_parameters():  # nothing else moves
+        if not name.startswith("mu."):
+            assert torch.equal(param, dict(dac.agent.named_parameters())[name]), name
+
+
+# ---------------------------------------------------------------------------------------- option entropy
+def _batch(nets: Networks, config: Config, rows: int = 16) -> Minibatch:
+    gen = torch.Generator().manual_seed(1)
+    obs = torch.randn(1, rows, 3, generator=gen)
+    options = torch.randint(0, config.options, (1, rows), generator=gen)
+    previous = torch.randint(0, config.options, (1, rows), generator=gen)
+    carried = torch.arange(rows)[None] % 4 != 0  # every fourth row an episode start
+    with torch.no_grad():
+        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination)
+        actions = heads.intra.gather(2, options[..., None, None].expand(1, rows, 1, 2)).squeeze(2)
+        logp_old = nets.agent.log_prob(heads, options, actions)
+    noise = lambda *shape: torch.randn(*shape, generator=gen)  # noqa: E731
+    return Minibatch(
+        obs=obs, actions=actions, options=options, previous=previous, logp_old=logp_old, q_old=noise(1, rows),
+        advantages=noise(1, rows), q_targets=noise(1, rows), sigma_targets=noise(1, rows).abs(),
+        termination=noise(1, rows) * carried, option=0.01 * noise(1, rows, config.options),
+        option_weight=torch.where(carried, torch.rand(1, rows, generator=gen), 1.0), carried=carried,
+    )  # fmt: skip
+
+
+def test_combined_entropy_is_that_of_dacs_high_policy():
+    config = dataclasses.replace(TINY, options=3, option_entropy="combined")
+    nets = Networks(config, [2], (3,), BOX)
+    with torch.no_grad():  # heads that are far from uniform, so that the two entropies differ
+        nets.agent.mu.weight.mul_(300.0)
+        nets.termination.head.weight.mul_(300.0)
+    mb = _batch(nets, config)
+    with torch.no_grad():
+        features = nets.agent.torso(mb.obs)
+        beta = nets.termination(features)[0]
+        mu = nets.agent.mu(features)[0].softmax(-1)
+        combined = mu.clone()
+        for r in range(mb.obs.shape[1]):
+            if mb.carried[0, r]:
+                b = beta[r, mb.previous[0, r]]
+                combined[r] = b * mu[r]
+                combined[r, mb.previous[0, r]] += 1 - b
+        expected = -(combined * combined.log()).sum(-1).mean()
+        mu_alone = -(mu * mu.log()).sum(-1).mean()
+    out = losses(config, nets, mb)["option_policy_entropy"][0]
+    torch.testing.assert_close(out, expected)
+    assert abs(expected - mu_alone) > 0.05
+    torch.testing.assert_close(
+        losses(dataclasses.replace(config, option_entropy="mu"), nets, mb)["option_policy_entropy"][0],
+        mu_alone,
+    )
+    # its gradient reaches the terminations (DAC trains beta through the high policy's entropy)
+    nets.termination.zero_grad()
+    losses(config, nets, mb)["option_policy_entropy"].sum().backward()
+    assert nets.termination.head.bias.grad.abs().sum() > 0
+
+
+def test_raw_option_advantages_are_not_divided_by_their_std():
+    config = dataclasses.replace(TINY, options=3, option_ent_coef=0.0)
+    nets = Networks(config, [2], (3,), BOX)
+    mb = _batch(nets, config)
+    with torch.no_grad():
+        mu = nets.agent.mu(nets.agent.torso(mb.obs)).softmax(-1)
+        raw = -(mb.option_weight * (mu * mb.option).sum(-1)).mean()
+        std = mb.option.flatten(1).std(1)[0]
+    normalised = losses(config, nets, mb)["option_policy_loss"][0]
+    unnormalised = losses(dataclasses.replace(config, norm_option_adv=False), nets, mb)["option_policy_loss"][
+        0
+    ]
+    torch.testing.assert_close(unnormalised, raw)
+    torch.testing.assert_close(normalised, raw / (std + 1e-8))
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"deliberation_reward": True}, "deliberation_reward=true charges deliberation_cost, which is 0"),
+        ({"option_entropy": "high"}, "option_entropy must be one of mu, combined"),
+        ({"option_head_scale": -1e-3}, "option_head_scale must be a finite number >= 0"),
+    ],
+)
+def test_config_rejects_bad_liveness_values_with_one_line(changes, message):
+    with pytest.raises(ValueError, match=message) as info:
+        dataclasses.replace(TINY, **changes)
+    assert "\n" not in str(info.value)
+
+
+# ------------------------------------------------------------------------------------- the runner's summary
+def test_final_option_usage_per_trial_and_live_count():
+    iterations = 20  # the last 10%: two iterations
+    usage = np.zeros((3, iterations, 2))
+    usage[:, :, 0] = 0.5
+    usage[0, -2:, 0] = [0.84, 0.94]  # trial 0: 0.89 / 0.11 at the end, live if long enough
+    usage[1, -2:, 0] = [0.95, 0.97]  # trial 1: 0.96 / 0.04, collapsed
+    usage[:, :, 1] = 1 - usage[:, :, 0]
+    duration = np.full((3, iterations), 1.0)
+    duration[:, -2:] = [[4.0, 8.0], [50.0, 50.0], [2.0, 8.0]]  # pooled: 2 / (1/4 + 1/8) = 5.33, 50, 3.2
+    divergence = np.tile(np.arange(iterations, dtype=float), (3, 1))
+    out = final_option_usage(usage, duration, divergence)
+    assert out["iterations"] == 2
+    np.testing.assert_allclose(out["share"], [[0.89, 0.11], [0.96, 0.04], [0.5, 0.5]])
+    np.testing.assert_allclose(out["duration"], [16 / 3, 50.0, 3.2])
+    np.testing.assert_allclose(out["divergence"], [18.5] * 3)
+    # trial 0 live (0.11 and 5.33 steps); trial 1 has an option under 10%; trial 2 switches every 3.2 steps
+    # (the arithmetic mean of its iterations, 5, would call it live)
+    assert out["live"].tolist() == [True, False, False]
+
+
+def test_a_checkpoint_from_before_the_divergence_column_resumes(tmp_path):
+    """Runs in flight when option_action_divergence was added resume: its first rows are NaN, the rest the same."""
+    from safevar.deep.checkpoint import save_checkpoint
+
+    whole = train(TINY)
+    run = tmp_path / "trial-0"
+    train(TINY, run_dir=run, max_iterations=2)
+    path = run / safe_oc.CHECKPOINT_NAME
+    ckpt = safe_oc.load_checkpoint(path)
+    ckpt["metrics"] = ckpt["metrics"][:, :-1]  # the layout written before the column
+    save_checkpoint(path, ckpt)
+    resumed = train(TINY, run_dir=run, resume=True)
+    for name, values in whole.metrics.items():
+        if name == "option_action_divergence":
+            assert np.isnan(resumed.metrics[name][:2]).all()
+            np.testing.assert_array_equal(resumed.metrics[name][2:], values[2:])
+        elif name != "steps_per_second":
+            np.testing.assert_array_equal(resumed.metrics[name], values, err_msg=name)
+
+
+def test_cli_writes_per_trial_option_usage_and_the_options_figure(tmp_path, capsys):
+    import json
+
+    from safevar.cli import main
+
+    out = tmp_path / "run"
+    argv = [
+        "train", "deep-safe-oc", "--env", "CartPole-v1", "--psi", "0", "0.1", "--trials", "2", "--out", str(out),
+        "--options", "2", "--total-steps", "256", "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2",
+        "--update-epochs", "1", "--tensorboard", "false", "--workers", "1",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert (out / "options.png").stat().st_size > 0 and "option_liveness" in summary
+    for row in summary["psi"]:
+        usage = np.array(row["final_option_usage_per_trial"])
+        assert usage.shape == (2, 2)
+        np.testing.assert_allclose(usage.sum(1), 1.0)
+        assert (
+            len(row["final_option_duration_per_trial"]) == len(row["final_option_divergence_per_trial"]) == 2
+        )
+        assert 0 <= row["live_trials"] <= 2
+        assert f"{row['live_trials']} of 2 trials keep every option" in printed
+
+
+def test_an_option_with_exactly_95_percent_is_logged(caplog):
+    state = safe_oc._Trials([TINY], (3,), gym.spaces.Box(-1.0, 1.0, (1,)))
+    with caplog.at_level("WARNING", logger="safevar"):
+        safe_oc._warn(state, 0, {"usage_option_0": 0.05, "usage_option_1": 0.95}, 0.5)
+    assert [r.getMessage().split(": ", 1)[1] for r in caplog.records] == ["option 1 takes 95% of the steps"]
