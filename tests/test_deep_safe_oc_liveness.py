@@ -137,6 +137,20 @@ def test_option_head_scale_scales_mu_and_beta_heads_only():
             assert torch.equal(param, dict(dac.agent.named_parameters())[name]), name
 
 
+def test_termination_floor_keeps_every_beta_above_it_and_changes_nothing_else():
+    plain = Networks(TINY, [3], (3,), BOX)
+    floored = Networks(dataclasses.replace(TINY, termination_floor=0.2), [3], (3,), BOX)
+    features = plain.agent.torso(torch.randn(1, 50, 3, generator=torch.Generator().manual_seed(0)))
+    with torch.no_grad():
+        raw = torch.sigmoid(plain.termination.head(features))
+        beta = floored.termination(features)
+    torch.testing.assert_close(beta, 0.2 + 0.8 * raw)  # the same head, squeezed into [0.2, 1]
+    assert float(beta.min()) >= 0.2
+    assert torch.equal(plain.termination(features), raw)  # no floor: the sigmoid itself, bit for bit
+    with pytest.raises(ValueError, match="termination_floor must be in"):
+        dataclasses.replace(TINY, termination_floor=1.0)
+
+
 # ---------------------------------------------------------------------------------------- option entropy
 def _batch(nets: Networks, config: Config, rows: int = 16) -> Minibatch:
     gen = torch.Generator().manual_seed(1)

@@ -233,6 +233,12 @@ class Config(ppo.PPOConfig):
         "push on mu however small the options' value gaps); false: raw, in normalised-reward units",
     )
     initial_beta: float = arg(0.5, "termination probability at initialisation, in (0, 1)")
+    termination_floor: float = arg(
+        0.0,
+        "a floor f in [0, 1) under every termination, beta = f + (1 - f) sigmoid(.): no option runs for more than "
+        "~1/f steps on average, so mu is consulted at least that often (against the termination asymmetry of the "
+        "HalfCheetah diagnosis, where the option with the higher Q learns never to end); 0: none",
+    )
     option_head_scale: float = arg(
         0.0,
         "orthogonal gain of the mu and termination heads' weights (biases: 0 and logit(initial_beta)); DAC's "
@@ -276,6 +282,10 @@ class Config(ppo.PPOConfig):
         for name in ("option_ent_coef", "deliberation_cost"):
             check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
         check(0 < self.initial_beta < 1, f"initial_beta must be in (0, 1), got {self.initial_beta}")
+        check(
+            math.isfinite(self.termination_floor) and 0 <= self.termination_floor < 1,
+            f"termination_floor must be in [0, 1), got {self.termination_floor}",
+        )
         check(
             not self.deliberation_reward or self.deliberation_cost > 0,
             "deliberation_reward=true charges deliberation_cost, which is 0: set deliberation_cost > 0",
@@ -451,7 +461,8 @@ class Agent(nn.Module):
 
 
 class Termination(nn.Module):
-    """``beta(s, w) = sigmoid(head(features))``, initialised near ``initial_beta`` everywhere."""
+    """``beta(s, w) = sigmoid(head(features))`` (with ``termination_floor`` f: ``f + (1 - f) sigmoid(.)``),
+    initialised near ``initial_beta`` (then ``f + (1 - f) initial_beta``) everywhere."""
 
     def __init__(
         self,
@@ -460,14 +471,17 @@ class Termination(nn.Module):
         options: int,
         initial_beta: float,
         gain: float = DEFAULT_HEAD_GAIN,
+        floor: float = 0.0,
     ) -> None:
         super().__init__()
         self.head = _head(generators, features, options, gain)
+        self.floor = floor
         with torch.no_grad():
             self.head.bias.fill_(math.log(initial_beta / (1.0 - initial_beta)))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(self.head(features))
+        beta = torch.sigmoid(self.head(features))
+        return self.floor + (1.0 - self.floor) * beta if self.floor else beta
 
 
 class VarianceCritic(nn.Module):
@@ -498,7 +512,7 @@ class Networks:
         features = self.agent.torso.features
         self.termination = Termination(
             generators, features, config.options, config.initial_beta,
-            config.option_head_scale or DEFAULT_HEAD_GAIN,
+            config.option_head_scale or DEFAULT_HEAD_GAIN, config.termination_floor,
         )  # fmt: skip
         # Built last, so that it never changes the others' initialisation.
         self.sigma = (
