@@ -68,16 +68,26 @@ def _is_number_or_per_option(tp: Any) -> bool:
     return len(args) == 2 and float in args and any(typing.get_origin(a) is tuple for a in args)
 
 
-def parse_number_or_per_option(text: str) -> float | tuple[float, ...]:
-    """``"0.1"`` -> 0.1, ``"8,8,20,20"`` -> (8.0, 8.0, 20.0, 20.0): the command-line form of a value that is one
-    number or one per option."""
+class NumbersError(argparse.ArgumentTypeError, ValueError):
+    """Text that is not a number or comma-separated numbers: as an argparse ``type`` error it is argparse's own
+    one-line error, and code that reads the text itself gets a ValueError (the CLI's one-line error)."""
+
+
+def number_or_per_option(text: Any, name: str = "the value") -> float | tuple[float, ...]:
+    """``"0.1"`` -> 0.1, ``"8,8,20,20"`` -> (8.0, 8.0, 20.0, 20.0): the text form of a value that is one number or
+    one per option (psi, a std budget); a :class:`NumbersError` naming ``name`` otherwise."""
     try:
-        values = tuple(float(v) for v in text.split(","))
+        values = tuple(float(v) for v in str(text).split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a number or comma-separated numbers (one per option), got {text!r}"
+        raise NumbersError(
+            f"{name} must be a number or comma-separated numbers (one per option), got {text!r}"
         ) from None
     return values[0] if len(values) == 1 else values
+
+
+def parse_number_or_per_option(text: str) -> float | tuple[float, ...]:
+    """:func:`number_or_per_option` as the ``type`` of a generated flag."""
+    return number_or_per_option(text)
 
 
 def add_config_arguments(

@@ -62,13 +62,7 @@ MAX_EXCESS = (
 )
 
 
-def budgets(config: Any) -> tuple[float, ...]:
-    """The budgets ``B_c`` of ``config`` (empty without a budget): one number, or one per option."""
-    value = config.std_budget
-    if value is None:
-        return ()
-    values = tuple(value) if isinstance(value, tuple | list) else (value,)
-    return () if all(v == 0 for v in values) else tuple(float(v) for v in values)
+budgets = budget_maths.budgets  # the config's B_c: one number, or one per option (empty without a budget)
 
 
 def budgeted(config: Any) -> bool:

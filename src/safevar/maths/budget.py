@@ -13,6 +13,7 @@ compile these two functions with numba (:mod:`safevar.tabular.budget`); the deep
 from __future__ import annotations
 
 import math
+from typing import Any
 
 # The moments' row: the running mean and second moment of the returns and o_n, their weight.
 MEAN, SECOND, WEIGHT = 0, 1, 2
@@ -21,6 +22,16 @@ TOLERANCE = 1.05  # the "within 1.05 B" share of the tabular summaries
 DEEP_TOLERANCE = (
     1.1  # the deep summaries' "within 1.1 B" share (100 test episodes a trial are a noisier estimate)
 )
+
+
+def budgets(config: Any) -> tuple[float, ...]:
+    """The std budgets ``B_c`` of a deep agent's ``config`` (empty without a budget): one number, or one per
+    option; ``std_budget`` unset or all 0 (or a config without the field) is no budget."""
+    value = getattr(config, "std_budget", None)
+    if value is None:
+        return ()
+    values = tuple(value) if isinstance(value, tuple | list) else (value,)
+    return () if all(v == 0 for v in values) else tuple(float(v) for v in values)
 
 
 def running_std(moments, ret, rate):

@@ -34,6 +34,7 @@ import numpy as np
 
 from safevar.config import add_config_arguments, config_from_args, config_from_dict, config_to_dict, psi_text
 from safevar.io import read_json, write_json
+from safevar.maths.budget import budgets as budget_of  # a config's std budgets (empty without one); no torch
 from safevar.runs import psi_runs
 from safevar.runs.algorithms import LEGACY_SWEEP_ALGORITHM, Algorithm, JobSpec, Point, ReportData
 from safevar.runs.psi_runs import SWEEP_FILE, load_trial, merge_point, psi_folder, trial_folder
@@ -267,13 +268,6 @@ _CHECKED_ENVS: set[tuple[str, str]] = set()
 BUDGET_TEST_EPISODES = (
     100  # a budgeted job's test episodes per trial (test_episodes, where set, takes their place)
 )
-
-
-def budget_of(config: Any) -> tuple[float, ...]:
-    """The config's std budgets (empty without one; :func:`safevar.deep.budget.budgets`, without torch)."""
-    value = getattr(config, "std_budget", None)
-    values = () if value is None else tuple(value) if isinstance(value, tuple | list) else (value,)
-    return () if all(v == 0 for v in values) else tuple(float(v) for v in values)
 
 
 def budget_arrays(paths: list[Path], length: int) -> dict[str, np.ndarray]:

@@ -41,7 +41,6 @@ Safe PPO's), that of a list ``psi-<v1>_<v2>_...`` (``psi-0_0_0.1_0.1``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -50,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from safevar.config import psi_text
+from safevar.config import number_or_per_option, psi_text
 from safevar.io import save_figure
 from safevar.runs import deep_family, deep_oc_four_rooms
 from safevar.runs.algorithms import JobSpec, Point, ReportData
@@ -64,13 +63,7 @@ Psi = float | tuple[float, ...]
 
 def parse_psi(text: str) -> Psi:
     """``"0.1"`` -> 0.1; ``"0,0,0.1,0.1"`` -> (0.0, 0.0, 0.1, 0.1)."""
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"psi must be a number or comma-separated numbers, got {text!r}"
-        ) from None
-    return values[0] if len(values) == 1 and "," not in text else values
+    return number_or_per_option(text, "psi")
 
 
 LIVE_SHARE = 0.10  # a live trial: every option holds at least this share of the final steps ...

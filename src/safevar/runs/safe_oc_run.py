@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from safevar.analysis.metrics import window_mean
-from safevar.config import config_to_dict, psi_text
+from safevar.config import config_to_dict, number_or_per_option, psi_text
 from safevar.envs.model import TabularModel
 from safevar.io import save_figure
 from safevar.runs.rundir import exact_summary, learning_summary, psi_label, psi_slug
@@ -48,11 +48,7 @@ RETURNS_ARRAYS = (  # returns.npz after psi and before the test phase's arrays
 
 def parse_psi(text: Any) -> float | tuple[float, ...]:
     """``"0.1"`` -> 0.1; ``"0,0,0.1,0.1"`` -> one value per option."""
-    try:
-        values = tuple(float(x) for x in str(text).split(","))
-    except ValueError:
-        raise ValueError(f"--psi {text!r}: expected a number or numbers joined by commas") from None
-    return values[0] if len(values) == 1 else values
+    return number_or_per_option(text, "--psi")
 
 
 def sample(model: TabularModel, result: safe_oc.Result, config: safe_oc.Config, episodes: int) -> Rollouts:

@@ -64,6 +64,7 @@ import numpy as np
 from numba import njit
 
 from safevar import exact
+from safevar.config import number_or_per_option
 from safevar.envs.model import TabularModel
 from safevar.maths import budget as budget_maths
 
@@ -86,12 +87,7 @@ def parse_budget(value: Any) -> float | tuple[float, ...] | None:
     if value is None or isinstance(value, bool):
         return value
     if isinstance(value, str):
-        try:
-            value = tuple(float(x) for x in value.split(","))
-        except ValueError:
-            raise ValueError(
-                f"std_budget {value!r}: expected a number or one number per option joined by commas"
-            ) from None
+        value = number_or_per_option(value, "std_budget")
     if isinstance(value, list | tuple):
         try:
             value = tuple(float(x) for x in value)
