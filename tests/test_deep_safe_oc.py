@@ -145,6 +145,7 @@ def random_batch(
         termination=torch.randn(1, rows, generator=gen) * carried,
         option=torch.randn(1, rows, W, generator=gen),
         option_weight=torch.where(carried, torch.rand(1, rows, generator=gen), 1.0), carried=carried,
+        multi=torch.zeros(1, rows, 0),
     )  # fmt: skip
 
 

@@ -12,16 +12,19 @@ import pytest
 
 torch = pytest.importorskip("torch")  # the deep extra; without it these tests are skipped, not broken
 
-from deep_helpers import tiny  # noqa: E402 - after the importorskip
-from safevar.deep import safe_oc  # noqa: E402
+from deep_helpers import assert_same_run, tiny  # noqa: E402 - after the importorskip
+from safevar.deep import ppo, safe_oc  # noqa: E402
 from safevar.deep.safe_oc import (  # noqa: E402
     Config,
     Minibatch,
     Networks,
     action_divergence,
     losses,
+    multi_update_weights,
     switch_costs,
     train,
+    weighted_surrogate,
+    weighted_value_loss,
 )
 from safevar.runs.deep_safe_oc_run import final_option_usage  # noqa: E402
 
@@ -168,6 +171,7 @@ def _batch(nets: Networks, config: Config, rows: int = 16) -> Minibatch:
         advantages=noise(1, rows), q_targets=noise(1, rows), sigma_targets=noise(1, rows).abs(),
         termination=noise(1, rows) * carried, option=0.01 * noise(1, rows, config.options),
         option_weight=torch.where(carried, torch.rand(1, rows, generator=gen), 1.0), carried=carried,
+        multi=torch.zeros(1, rows, 0),
     )  # fmt: skip
 
 
@@ -225,6 +229,8 @@ def test_raw_option_advantages_are_not_divided_by_their_std():
         ({"deliberation_reward": True}, "deliberation_reward=true charges deliberation_cost, which is 0"),
         ({"option_entropy": "high"}, "option_entropy must be one of mu, combined"),
         ({"option_head_scale": -1e-3}, "option_head_scale must be a finite number >= 0"),
+        ({"option_multi_update": 1.5}, r"option_multi_update must be in \[0, 1\]"),
+        ({"option_multi_update": float("nan")}, r"option_multi_update must be in \[0, 1\]"),
     ],
 )
 def test_config_rejects_bad_liveness_values_with_one_line(changes, message):
@@ -305,3 +311,130 @@ def test_an_option_with_exactly_95_percent_is_logged(caplog):
     with caplog.at_level("WARNING", logger="safevar"):
         safe_oc._warn(state, 0, {"usage_option_0": 0.05, "usage_option_1": 0.95}, 0.5)
     assert [r.getMessage().split(": ", 1)[1] for r in caplog.records] == ["option 1 takes 95% of the steps"]
+
+
+# ---------------------------------------------------------------------- multi-updates (MOC): every option learns
+def test_multi_update_weights_by_hand():
+    beta = np.array([[0.2, 0.6], [0.2, 0.6], [0.9, 0.1]])
+    mu = np.array([[0.3, 0.7], [0.3, 0.7], [0.5, 0.5]])
+    previous, carried, options = np.array([0, 1, 0]), np.array([True, True, False]), np.array([0, 1, 1])
+    logp = np.log(np.array([[0.5, 0.25], [0.5, 0.25], [0.1, 0.4]]))
+    weight, log_rho = multi_update_weights(beta, mu, previous, carried, options, logp, 1.0)
+    # row 0: option 0 ran on (beta 0.2): p = (0.8 + 0.2 * 0.3, 0.2 * 0.7); row 1: option 1 ran on (beta 0.6):
+    # p = (0.6 * 0.3, 0.4 + 0.6 * 0.7); row 2, an episode start: p = mu
+    np.testing.assert_allclose(weight, [[0.86, 0.14], [0.18, 0.82], [0.5, 0.5]])
+    # rho_w = pi_w(a) / pi_{w_t}(a), truncated at 1: row 0 (ran 0) 0.5; row 1 (ran 1) 2 -> 1; row 2 (ran 1) 0.25
+    np.testing.assert_allclose(np.exp(log_rho), [[1.0, 0.5], [1.0, 1.0], [0.25, 1.0]])
+    half, _ = multi_update_weights(beta, mu, previous, carried, options, logp, 0.5)
+    np.testing.assert_allclose(half, 0.5 * np.eye(2)[options] + 0.5 * weight)
+    np.testing.assert_array_equal(multi_update_weights(beta, mu, previous, carried, options, logp, 0.0)[0],
+                                  np.eye(2)[options])  # fmt: skip
+
+
+@pytest.mark.parametrize("clip_vloss", [True, False])
+def test_weighted_losses_with_the_running_option_alone_are_ppos(clip_vloss):
+    config = dataclasses.replace(TINY, options=3, clip_vloss=clip_vloss)
+    gen = torch.Generator().manual_seed(4)
+    log_ratio, new, old = (0.3 * torch.randn(2, 40, 3, generator=gen) for _ in range(3))
+    adv, targets = torch.randn(2, 40, generator=gen), torch.randn(2, 40, generator=gen)
+    options = torch.randint(0, 3, (2, 40), generator=gen)
+    onehot = torch.nn.functional.one_hot(options, 3).float()
+    pick = lambda x: x.gather(-1, options[..., None]).squeeze(-1)  # noqa: E731
+    torch.testing.assert_close(
+        weighted_surrogate(log_ratio, adv, onehot, config),
+        ppo.clipped_surrogate(pick(log_ratio), adv, config),
+    )
+    torch.testing.assert_close(
+        weighted_value_loss(new, old, targets, onehot, config),
+        ppo.value_loss(pick(new), pick(old), targets, config),
+    )
+    # weights add: two options at half weight each is the mean of their two losses
+    half = torch.full((2, 40, 3), 0.5) * torch.tensor([1.0, 1.0, 0.0])
+    both = [ppo.clipped_surrogate(log_ratio[..., w], adv, config) for w in (0, 1)]
+    torch.testing.assert_close(weighted_surrogate(log_ratio, adv, half, config), 0.5 * (both[0] + both[1]))
+
+
+def _per_row_surrogate(log_ratio: torch.Tensor, adv: torch.Tensor, config: Config) -> torch.Tensor:
+    """PPO's clipped surrogate of each row, ``[K, B]``, advantages normalised over the minibatch."""
+    adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+    ratio = log_ratio.exp()
+    eps = config.clip_coef
+    return torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps))
+
+
+def _multi(nets: Networks, mb: Minibatch, weight: torch.Tensor, log_rho: torch.Tensor) -> Minibatch:
+    with torch.no_grad():
+        features = nets.agent.torso(mb.obs)
+        heads = nets.agent.option_heads(features, nets.termination)
+        logp_all, q_all = nets.agent.log_prob_all(heads, mb.actions), nets.agent.q(mb.obs, features)
+    return mb._replace(multi=torch.stack([weight, log_rho, logp_all, q_all], 2))
+
+
+def test_multi_update_with_the_running_option_alone_gives_the_plain_losses():
+    config = dataclasses.replace(TINY, options=3, psi=0.1)
+    nets = Networks(config, [2], (3,), BOX)
+    with torch.no_grad():  # a log-std that is not 0, so that its sign counts
+        nets.agent.actor_logstd.copy_(0.3 * torch.randn(1, 3, 2, generator=torch.Generator().manual_seed(5)))
+    mb = _batch(nets, config)
+    mb = mb._replace(actions=mb.actions + 0.4)  # off the means, so that the log-std counts
+    with torch.no_grad():  # log_prob_all's running column is log_prob
+        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination)
+        mb = mb._replace(logp_old=nets.agent.log_prob(heads, mb.options, mb.actions))
+        torch.testing.assert_close(
+            nets.agent.log_prob_all(heads, mb.actions).gather(-1, mb.options[..., None]).squeeze(-1),
+            nets.agent.log_prob(heads, mb.options, mb.actions),
+        )
+    mb = mb._replace(q_old=nets.agent.q(mb.obs, nets.agent.torso(mb.obs)).detach().gather(
+        -1, mb.options[..., None]).squeeze(-1), logp_old=mb.logp_old - 0.05)  # fmt: skip
+    onehot = torch.nn.functional.one_hot(mb.options, 3).float()
+    multi = _multi(nets, mb, onehot, torch.zeros_like(onehot))
+    multi = multi._replace(multi=multi.multi.clone())
+    multi.multi[:, :, 2] -= 0.05  # the same old log-probabilities as logp_old
+    plain = losses(config, nets, mb)
+    moc = losses(dataclasses.replace(config, option_multi_update=1.0), nets, multi)
+    for name in ("policy_loss", "value_loss", "variance_loss", "termination_loss", "option_policy_loss"):
+        torch.testing.assert_close(moc[name], plain[name], msg=name)
+
+
+def test_an_option_that_never_ran_learns_only_with_multi_updates():
+    config = dataclasses.replace(TINY, options=2)
+    nets = Networks(config, [2], (3,), BOX)
+    mb = _batch(nets, config)
+    mb = mb._replace(options=torch.zeros_like(mb.options), previous=torch.zeros_like(mb.previous))
+    with torch.no_grad():
+        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination)
+        mb = mb._replace(actions=heads.intra[:, :, 0] + 0.3, logp_old=torch.zeros(1, mb.obs.shape[1]))
+        beta = heads.beta.numpy().astype(np.float64)[0]
+        mu = heads.mu_logits.softmax(-1).numpy().astype(np.float64)[0]
+        logp = nets.agent.log_prob_all(heads, mb.actions).numpy().astype(np.float64)[0]
+    weight, log_rho = multi_update_weights(beta, mu, mb.previous.numpy()[0], mb.carried.numpy()[0],
+                                           mb.options.numpy()[0], logp, 1.0)  # fmt: skip
+    as32 = lambda x: torch.from_numpy(x[None]).float()  # noqa: E731
+    mb = _multi(nets, mb, as32(weight), as32(log_rho))
+    mb.multi[:, :, 2] = torch.zeros_like(mb.multi[:, :, 2])  # old log-probs 0, as logp_old above
+
+    def option_1_gradients(m: float) -> tuple[float, float]:
+        nets.agent.zero_grad()
+        out = losses(dataclasses.replace(config, option_multi_update=m), nets, mb)
+        (out["policy_loss"] + out["value_loss"]).sum().backward()
+        intra = nets.agent.intra.weight.grad[0, :, 2:4]  # option 1: outputs 2-3 of the intra head
+        return float(intra.abs().sum()), float(nets.agent.q_head.weight.grad[0, :, 1].abs().sum())
+
+    # the loss is each option's clipped surrogate on r_w rho_w, weighted (here: the hand-made sum of two PPO losses)
+    with torch.no_grad():
+        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination)
+        log_ratio = nets.agent.log_prob_all(heads, mb.actions) + mb.multi[:, :, 1]
+        expected = sum(
+            (mb.multi[:, :, 0, w] * _per_row_surrogate(log_ratio[..., w], mb.advantages, config)).mean(1)
+            for w in (0, 1)
+        )
+        got = losses(dataclasses.replace(config, option_multi_update=1.0), nets, mb)["policy_loss"]
+    torch.testing.assert_close(got, expected)
+    assert option_1_gradients(0.0) == (0.0, 0.0)  # the running option alone: option 1 is starved
+    policy, critic = option_1_gradients(1.0)
+    assert policy > 0 and critic > 0
+
+
+def test_multi_update_runs_and_repeats_bit_for_bit():
+    config = dataclasses.replace(TINY, option_multi_update=1.0, psi=0.1)
+    assert_same_run(train(config), train(config))

@@ -78,7 +78,13 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
   one-hot, ``benchmarks/deep_safe_oc_four_rooms.py``: mu's entropy fell from 1.39 to 0.29 in 20k steps, and in one
   of four psi = 0.5 trials one option took every step and the agent stopped reaching the goal; at 0.1 that trial
   learned, 20.8 steps an episode, as did a psi = 0 trial beside it);
-* critics: ``Q`` as PPO's value loss (clipped with ``clip_vloss``), sigma a plain squared error.
+* critics: ``Q`` as PPO's value loss (clipped with ``clip_vloss``), sigma a plain squared error;
+* with ``option_multi_update`` m > 0 (MOC's multi-updates): the intra-option surrogate and both critics' errors of
+  every option at every sample, option w weighted ``(1 - m) [w = w_t] + m p(w | s_t, w_{t-1})`` and importance
+  weighted by ``pi_w(a_t | s_t) / pi_{w_t}(a_t | s_t)`` truncated at 1 (:func:`multi_update_weights`,
+  :func:`weighted_surrogate`, :func:`weighted_value_loss`), every option fitted to the running option's advantage
+  and targets, so that a rarely run option still learns; the entropy, KL and clip statistics stay the running
+  option's.
 
 Initialisation: the mu and termination heads are orthogonal with gain 0.01 (biases 0 and ``logit(initial_beta)``),
 so mu starts uniform to 4 digits (its entropy is ln W at the first iteration); ``option_head_scale`` sets that
@@ -157,6 +163,7 @@ __all__ = [
     "make_torso",
     "make_vector_env",
     "metric_names",
+    "multi_update_weights",
     "normalises_obs",
     "option_advantages",
     "option_targets",
@@ -166,6 +173,8 @@ __all__ = [
     "torso_kind",
     "train",
     "train_batch",
+    "weighted_surrogate",
+    "weighted_value_loss",
 ]
 
 CHECKPOINT_FORMAT = "safevar.deep_safe_oc"
@@ -249,6 +258,13 @@ class Config(ppo.PPOConfig):
         "what option_ent_coef's entropy bonus is taken of: mu (PPOC's) or combined, DAC's high policy "
         "(1 - beta(s, w_prev)) onehot(w_prev) + beta(s, w_prev) mu (mu alone at episode starts)",
     )
+    option_multi_update: float = arg(
+        0.0,
+        "m in [0, 1]: train every option's policy and critics on every sample (MOC's multi-updates, Klissarov and "
+        "Precup 2021), option w weighted (1 - m) [w = w_t] + m p(w | s_t, w_{t-1}) with the importance ratio "
+        "pi_w(a | s) / pi_{w_t}(a | s) truncated at 1, so that an option the agent rarely runs still learns; "
+        "0: the running option only",
+    )
     shared_torso: bool = arg(False, "one torso under every head; false: Q and sigma have torsos of their own")
     learn_options: bool = arg(
         True, "train the option heads; false holds the initial options fixed and trains only the critics"
@@ -289,6 +305,10 @@ class Config(ppo.PPOConfig):
         check(
             not self.deliberation_reward or self.deliberation_cost > 0,
             "deliberation_reward=true charges deliberation_cost, which is 0: set deliberation_cost > 0",
+        )
+        check(
+            math.isfinite(self.option_multi_update) and 0 <= self.option_multi_update <= 1,
+            f"option_multi_update must be in [0, 1], got {self.option_multi_update}",
         )
         check(
             math.isfinite(self.option_head_scale) and self.option_head_scale >= 0,
@@ -447,6 +467,15 @@ class Agent(nn.Module):
             return out.log_softmax(-1).gather(-1, actions.long()[..., None]).squeeze(-1)
         logstd = self.actor_logstd[:, None].expand_as(heads.intra).gather(2, index).squeeze(2)
         z = (actions - out) * torch.exp(-logstd)
+        return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+    def log_prob_all(self, heads: Heads, actions: torch.Tensor) -> torch.Tensor:
+        """``log pi_w(a | s)`` of the given actions under every option, ``[K, n, W]``."""
+        if not self.continuous:
+            index = actions.long()[..., None, None].expand(*actions.shape[:2], self.options, 1)
+            return heads.intra.log_softmax(-1).gather(-1, index).squeeze(-1)
+        logstd = self.actor_logstd[:, None]  # [K, 1, W, A]
+        z = (actions[:, :, None] - heads.intra) * torch.exp(-logstd)
         return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
 
     def entropy(self, heads: Heads, options: torch.Tensor) -> torch.Tensor:
@@ -660,6 +689,34 @@ def switch_costs(
 
 
 # --------------------------------------------------------------------------------------------------- training
+def multi_update_weights(
+    beta: np.ndarray,
+    mu: np.ndarray,
+    previous: np.ndarray,
+    carried: np.ndarray,
+    options: np.ndarray,
+    logp: np.ndarray,
+    m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """MOC's multi-update weights of every option at each sample, ``(weight, log_rho)``, ``[..., W]`` each.
+
+    ``beta, mu, logp``: ``[..., W]`` at the samples' states (``logp[..., w] = log pi_w(a_t | s_t)`` of the action
+    taken), ``previous, carried, options``: ``[...]``. ``p(w) = (1 - beta(s_t, w_{t-1})) [w = w_{t-1}] + beta(s_t,
+    w_{t-1}) mu(w | s_t)`` where a running option entered ``s_t``, ``mu(w | s_t)`` at an episode start: the chance
+    that option w runs at ``s_t``. ``weight = (1 - m) onehot(w_t) + m p`` and ``log_rho = min(0, log pi_w(a_t | s_t)
+    - log pi_{w_t}(a_t | s_t))`` (0 at ``w_t``). Without the truncation, ``sum_w p(w) rho_w f(w, a_t)`` has the
+    expectation ``sum_w p(w) E_{a ~ pi_w} f(w, a)`` whatever option ran, which is what the running option's own
+    sample ``f(w_t, a_t)`` estimates, so any m aims at the same objective; the truncation at 1 (Retrace's) bounds
+    the loss where another option makes the action likelier than the running one (MOC leaves it unbounded).
+    """
+    width = mu.shape[-1]
+    b = np.take_along_axis(beta, previous[..., None], -1)
+    p = np.where(carried[..., None], (1.0 - b) * np.eye(width)[previous] + b * mu, mu)
+    weight = (1.0 - m) * np.eye(width)[options] + m * p
+    log_rho = np.minimum(logp - np.take_along_axis(logp, options[..., None], -1), 0.0)
+    return weight, log_rho
+
+
 def train(config: Config, *, run_dir: str | Path | None = None, **options: Any) -> Result:
     """Train one trial (a batch of one); with ``run_dir``, write its folder. ``options`` as :func:`train_batch`'s
     (the same as Safe PPO's ``train``)."""
@@ -882,6 +939,38 @@ class Minibatch(NamedTuple):
     option: torch.Tensor  # eq. 7's X - baseline, [K, B, W]
     option_weight: torch.Tensor  # beta(s_t, w_{t-1}), or 1 at an episode start
     carried: torch.Tensor  # bool: s_t was entered by a running option (not an episode start)
+    # with option_multi_update, [K, B, 4, W]: each option's weight, log_rho (multi_update_weights), log pi_w(a_t |
+    # s_t) and Q(s_t, w) of the rollout; [K, B, 0] without
+    multi: torch.Tensor
+
+
+def weighted_surrogate(
+    log_ratio: torch.Tensor, advantages: torch.Tensor, weight: torch.Tensor, config: Any
+) -> torch.Tensor:
+    """PPO's clipped surrogate of every option at once, per trial ``[K]``: ``mean_rows sum_w weight_w max(-A r_w,
+    -A clip(r_w, 1 - eps, 1 + eps))``; ``log_ratio, weight``: ``[K, B, W]`` (``r_w`` includes the importance ratio),
+    ``advantages``: ``[K, B]``, normalised per minibatch as :func:`safevar.deep.ppo.clipped_surrogate` does. With
+    ``weight = onehot(w_t)`` it is that function on the running option's ratio."""
+    eps = config.clip_coef
+    ratio = log_ratio.exp()
+    adv = advantages
+    if config.norm_adv:
+        adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+    adv = adv[..., None]
+    return (weight * torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps))).sum(-1).mean(1)
+
+
+def weighted_value_loss(
+    new: torch.Tensor, old: torch.Tensor, targets: torch.Tensor, weight: torch.Tensor, config: Any
+) -> torch.Tensor:
+    """:func:`safevar.deep.ppo.value_loss` of every option at once, ``[K]``: ``new, old, weight`` ``[K, B, W]``,
+    ``targets`` ``[K, B]`` (the running option's target serves every option, as in MOC)."""
+    targets = targets[..., None]
+    error = (new - targets) ** 2
+    if config.clip_vloss:
+        eps = config.clip_coef
+        error = torch.max(error, (old + (new - old).clamp(-eps, eps) - targets) ** 2)
+    return 0.5 * (weight * error).sum(-1).mean(1)
 
 
 def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Tensor]:
@@ -894,15 +983,30 @@ def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Ten
     heads = nets.agent.option_heads(features, nets.termination)
     # Intra-option policies (eq. 5): PPO's clipped surrogate on the penalised advantage.
     log_ratio = nets.agent.log_prob(heads, mb.options, mb.actions) - mb.logp_old
-    policy = ppo.clipped_surrogate(log_ratio, mb.advantages, config)
+    multi = config.option_multi_update > 0
+    if multi:  # every option on every sample (MOC), weighted by multi_update_weights
+        weight, log_rho, logp_old, q_old = mb.multi.unbind(2)
+        critic_weight = weight * log_rho.exp()
+        log_ratio_all = nets.agent.log_prob_all(heads, mb.actions) - logp_old + log_rho
+        policy = weighted_surrogate(log_ratio_all, mb.advantages, weight, config)
+    else:
+        policy = ppo.clipped_surrogate(log_ratio, mb.advantages, config)
     entropy = nets.agent.entropy(heads, mb.options)
     # Critics.
-    q = nets.agent.q(mb.obs, features).gather(-1, mb.options[..., None]).squeeze(-1)
-    value = ppo.value_loss(q, mb.q_old, mb.q_targets, config)
+    q_all = nets.agent.q(mb.obs, features)
+    if multi:
+        value = weighted_value_loss(q_all, q_old, mb.q_targets, critic_weight, config)
+    else:
+        q = q_all.gather(-1, mb.options[..., None]).squeeze(-1)
+        value = ppo.value_loss(q, mb.q_old, mb.q_targets, config)
     variance = torch.zeros_like(value)
     if nets.sigma is not None:
-        sigma = nets.sigma(mb.obs, features).gather(-1, mb.options[..., None]).squeeze(-1)
-        variance = 0.5 * ((sigma - mb.sigma_targets) ** 2).mean(1)
+        sigma_all = nets.sigma(mb.obs, features)
+        if multi:
+            variance = 0.5 * (critic_weight * (sigma_all - mb.sigma_targets[..., None]) ** 2).sum(-1).mean(1)
+        else:
+            sigma = sigma_all.gather(-1, mb.options[..., None]).squeeze(-1)
+            variance = 0.5 * ((sigma - mb.sigma_targets) ** 2).mean(1)
     # Terminations (eq. 6): the gradient of beta(s, w) (A_Q - psi_w A_sigma + xi), at the states w entered.
     beta = heads.beta.gather(-1, mb.previous[..., None]).squeeze(-1)
     termination = (beta * mb.termination).mean(1)
@@ -966,6 +1070,9 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
             pad_rows(torch.cat([flat_act, flat_act[:, :n_envs]], 1)),
         )
         logp_old = nets.agent.log_prob(heads, *padded)[:, :rows]
+        logp_all = (
+            numpy64(nets.agent.log_prob_all(heads, padded[1]), rows) if config.option_multi_update else None
+        )
         final = None
         if rollout["truncated"].any():
             final_in = pad_rows(torch.from_numpy(rollout["final_obs"].reshape(k_trials, rows, *obs_shape)))
@@ -1011,6 +1118,13 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         return torch.from_numpy(x.reshape(k_trials, rows, *x.shape[3:]))
 
     old_q = pick(q_t[:-1])
+    multi = np.zeros((steps, k_trials, n_envs, 0))
+    if logp_all is not None:
+        logp_t = time_major(logp_all)
+        weight, log_rho = multi_update_weights(
+            beta_t[:-1], mu_t[:-1], previous, carried, options, logp_t, config.option_multi_update
+        )
+        multi = np.stack([weight, log_rho, logp_t, q_t[:-1]], axis=-2)  # [T, K, E, 4, W]
     data = Minibatch(
         obs=flat_obs, actions=flat_act, options=flat_opt,
         previous=torch.from_numpy(rollout["previous"].reshape(k_trials, rows)), logp_old=logp_old,
@@ -1018,7 +1132,7 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         q_targets=trial_major(targets["q_targets"]), sigma_targets=trial_major(targets["sigma_targets"]),
         termination=trial_major(heads_t["termination"]), option=trial_major(heads_t["option"]),
         option_weight=trial_major(heads_t["option_weight"]),
-        carried=torch.from_numpy(rollout["carried"].reshape(k_trials, rows)),
+        carried=torch.from_numpy(rollout["carried"].reshape(k_trials, rows)), multi=trial_major(multi),
     )  # fmt: skip
     stats = _update(config, state, rollout["lrs"], data)
     explained = {
