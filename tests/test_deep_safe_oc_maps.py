@@ -22,10 +22,11 @@ from safevar.deep.safe_oc import (  # noqa: E402
     tabular_options,
     train_batch,
 )
-from safevar.envs.four_rooms import FourRoomsEnv, build_model, observations_of_states  # noqa: E402
+from safevar.envs.four_rooms import FourRoomsEnv, build_model, hallway_states, observations_of_states  # noqa: E402
 from safevar.report import _run_section  # noqa: E402
 from safevar.runs.deep_oc_four_rooms import checkpoint_arrays, four_rooms_env  # noqa: E402
 from safevar.tabular import option_model  # noqa: E402
+from safevar.tabular.option_model import termination_flow  # noqa: E402
 from safevar.tabular.rollouts import sample_option_rollouts  # noqa: E402
 
 pytestmark = pytest.mark.deep
@@ -172,6 +173,17 @@ def test_cli_on_four_rooms_writes_the_maps_and_the_exact_figures(tmp_path, capsy
                 100, seed=config.seed, gamma=config.gamma, max_steps=60,
             )  # fmt: skip
             assert row["frozen_visit_fraction_per_trial"][k] == rollouts.frozen_visit_fraction[0]
+            # where the options end: the exact flow of these tables near the paper's hallways
+            arrivals, ends = termination_flow(
+                model, tables["intra_policy"], tables["termination"], tables["option_policy"]
+            )
+            near = hallway_states(radius=1)
+            np.testing.assert_allclose(
+                row["hallway_termination_share_per_trial"][k], ends[near].sum(0) / ends.sum(0), rtol=1e-12
+            )
+            assert row["hallway_arrival_share_pooled_per_trial"][k] == pytest.approx(
+                arrivals[near].sum() / arrivals.sum(), rel=1e-12
+            )
         assert row["exact_start_return_std"] == pytest.approx(
             np.mean(row["exact_start_return_std_per_trial"])
         )

@@ -146,6 +146,32 @@ def parse_layout(layout: str) -> dict:
     }
 
 
+def hallway_states(layout: str = FOUR_ROOMS_FROZEN, radius: int = 0) -> np.ndarray:
+    """The states (sorted ints) of a map's hallways: free cells with walls on both sides across one axis (left and
+    right, or above and below), as the doorways between the rooms; with ``radius`` r > 0 also every free cell
+    within r steps (4-neighbour moves through free cells) of one. The paper's map has four: 25 (top, in the frozen
+    diamond), 51 (west), 62 (east, the goal) and 88 (south)."""
+    parsed = parse_layout(layout)
+    walls, cells, index = parsed["walls"], parsed["cells"], parsed["index"]
+    doors = [
+        s
+        for s, (i, j) in enumerate(cells)
+        if (walls[i, j - 1] and walls[i, j + 1]) or (walls[i - 1, j] and walls[i + 1, j])
+    ]
+    near = set(doors)
+    frontier = list(doors)
+    for _ in range(radius):
+        frontier = [
+            int(index[cells[s][0] + di, cells[s][1] + dj])
+            for s in frontier
+            for di, dj in MOVES
+            if index[cells[s][0] + di, cells[s][1] + dj] >= 0
+        ]
+        frontier = [s for s in frontier if s not in near]
+        near.update(frontier)
+    return np.array(sorted(near), dtype=np.int64)
+
+
 def resolve_layout(layout: str) -> str:
     """The ASCII map of ``layout``: a name of :data:`MAPS`, or a map (several rows) returned as it is."""
     if layout in MAPS:

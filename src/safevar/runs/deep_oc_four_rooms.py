@@ -11,6 +11,10 @@ tabular Safe OC's final options are (:mod:`safevar.runs.safe_oc_run`):
   ``reward_scale`` is a training device and is not applied);
 * the exact frozen-visit fraction: the expected steps begun in frozen cells over the expected steps of an episode
   (:func:`safevar.tabular.safe_oc.cell_visits`); both exact figures are without the env's time limit;
+* where the options end: the share of each option's expected terminations, and of its expected arrivals, in the
+  cells within one step of a hallway (:func:`hallway_figures`; exact, from
+  :func:`safevar.tabular.option_model.termination_flow`): options that end near hallways (the Option-Critic
+  picture) have a termination share above their arrival share;
 * :data:`TEST_EPISODES` test episodes on the option model and one recorded trajectory from state 0 (the top-left
   corner), :func:`safevar.tabular.rollouts.sample_option_rollouts` with the trial's seed and the env's time limit:
   the test-phase visits and frozen fraction, the returns for ``safevar report``'s risk table, Fig. 5's trajectory.
@@ -55,6 +59,7 @@ class FourRooms:
     model: TabularModel
     obs_mode: str  # "onehot" or "pixels": what the agent sees
     max_steps: int  # the time limit of an episode (the test episodes')
+    layout: str  # the ASCII map (where the hallways are)
 
 
 def four_rooms_env(env_id: str, max_episode_steps: int = 0) -> FourRooms | None:
@@ -81,7 +86,7 @@ def four_rooms_env(env_id: str, max_episode_steps: int = 0) -> FourRooms | None:
         if not np.array_equal(obs, observations_of_states(base.model, mode, np.array([base.s]))[0]):
             return None  # a wrapper changes what the agent sees
         limit = max_episode_steps or (env.spec.max_episode_steps if env.spec else None) or DEFAULT_MAX_STEPS
-        return FourRooms(base.model, mode, int(limit))
+        return FourRooms(base.model, mode, int(limit), base.layout)
     finally:
         env.close()
 
@@ -125,6 +130,30 @@ def exact_figures(model: TabularModel, options: dict[str, np.ndarray], gamma: fl
     }
 
 
+HALLWAY_RADIUS = 1  # "near a hallway": a hallway cell or a free cell next to one
+
+
+def hallway_figures(env: FourRooms, options: dict[str, np.ndarray]) -> dict[str, np.ndarray | float]:
+    """Where one trial's options end, exactly (:func:`safevar.tabular.option_model.termination_flow`): per option
+    the share of its expected terminations, and of its expected arrivals, in the cells within
+    :data:`HALLWAY_RADIUS` of a hallway (:func:`safevar.envs.four_rooms.hallway_states`), and both pooled over the
+    options; NaN where the options may never reach the goal."""
+    from safevar.envs.four_rooms import hallway_states
+    from safevar.tabular.option_model import hallway_shares, termination_flow
+
+    try:
+        flow = termination_flow(
+            env.model, options["intra_policy"], options["termination"], options["option_policy"]
+        )
+        shares = hallway_shares(*flow, hallway_states(env.layout, HALLWAY_RADIUS))
+    except np.linalg.LinAlgError:
+        width = options["termination"].shape[1]
+        nan = np.full(width, np.nan)
+        shares = {"termination_share": nan, "arrival_share": nan, "termination_share_pooled": np.nan,
+                  "arrival_share_pooled": np.nan}  # fmt: skip
+    return {f"hallway_{name}": value for name, value in shares.items()}
+
+
 def job_arrays(
     tables: list[dict[str, np.ndarray]],
     env: FourRooms,
@@ -140,6 +169,7 @@ def job_arrays(
     from safevar.tabular.rollouts import sample_option_rollouts
 
     exact = [exact_figures(env.model, t, gamma) for t in tables]
+    hallways = [hallway_figures(env, t) for t in tables]
     rollouts = [
         sample_option_rollouts(
             env.model,
@@ -164,6 +194,7 @@ def job_arrays(
         "test_frozen_fraction": np.concatenate([r.frozen_visit_fraction for r in rollouts]),
         "test_trajectory_states": stack("trajectory_states"),
         "test_trajectory_options": stack("trajectory_options"),
+        **{name: np.array([h[name] for h in hallways]) for name in hallways[0]},
         **{
             name: np.stack([t[name] for t in tables])
             for name in ("intra_policy", "termination", "option_policy")
@@ -208,6 +239,14 @@ def summary_fields(point: Any) -> dict[str, Any]:
         "test_discounted_return_std_within": float(np.mean(returns.std(axis=1, ddof=1))),
         "test_return_mean": float(_merged(point, "test_returns").mean()),
     })  # fmt: skip
+    if "hallway_termination_share" in point.arrays[0]:  # jobs written before it have none
+        for name in ("termination_share", "arrival_share"):
+            fields[f"hallway_{name}_per_trial"] = _merged(point, f"hallway_{name}").tolist()
+            pooled = _merged(point, f"hallway_{name}_pooled")
+            fields[f"hallway_{name}_pooled_per_trial"] = pooled.tolist()
+            fields[f"hallway_{name}_pooled"] = (
+                float(np.nanmean(pooled)) if np.isfinite(pooled).any() else None
+            )
     return fields
 
 
@@ -258,14 +297,27 @@ def format_rows(summary: dict[str, Any]) -> list[str]:
     rows = [r for r in summary["psi"] if "exact_start_return_mean" in r]
     if not rows:
         return []
-    lines = [f"{'psi':>14} {'exact G':>8} {'std':>6} {'frozen (exact)':>14} {'frozen (test)':>13}"]
+    halls = all(r.get("hallway_termination_share_pooled") is not None for r in rows)
+    head = f"{'psi':>14} {'exact G':>8} {'std':>6} {'frozen (exact)':>14} {'frozen (test)':>13}"
+    lines = [head + (f" {'ends near halls':>15} {'passes halls':>12}" if halls else "")]
     for r in rows:
-        lines.append(
+        line = (
             f"{psi_text(r['psi']):>14} {r['exact_start_return_mean']:>8.2f} {r['exact_start_return_std']:>6.2f} "
             f"{r['exact_frozen_visit_fraction']:>14.3f} {r['frozen_visit_fraction']:>13.3f}"
         )
+        if halls:
+            line += (
+                f" {r['hallway_termination_share_pooled']:>15.3f} {r['hallway_arrival_share_pooled']:>12.3f}"
+            )
+        lines.append(line)
     lines.append(
         "exact G: the final options' discounted start return on the Four Rooms model (mean, std), mean over trials; "
         "frozen: share of steps in frozen cells (exact, and in the test episodes)"
+        + (
+            "; ends near halls / passes halls: the share of the options' expected terminations / arrivals in cells "
+            "within one step of a hallway (exact, pooled over the options, mean over trials)"
+            if halls
+            else ""
+        )
     )
     return lines

@@ -40,6 +40,39 @@ def option_model(model: TabularModel, termination: NDArray, option_policy: NDArr
     )
 
 
+def termination_flow(
+    model: TabularModel, intra_policy: NDArray, termination: NDArray, option_policy: NDArray
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(arrivals, terminations)``, ``[S, W]`` each, of fixed options, exactly, per episode, without the time limit:
+    ``arrivals[s', w]`` the expected number of times option w is running when the agent enters ``s'`` (before
+    ``beta(s', w)`` is drawn), ``terminations = arrivals * beta``; 0 at terminal states (the episode ends there, no
+    option terminates). With ``n(s, w)`` the expected visits of :func:`option_model`'s pairs,
+    ``arrivals[s', w] = sum_{s, a} n(s, w) pi_w(a | s) P(s' | s, a)``."""
+    S, W, _ = intra_policy.shape
+    aug = option_model(model, termination, option_policy)
+    P = np.einsum("za,zay->zy", flat_policy(intra_policy), aug.P)
+    live = np.flatnonzero(~aug.terminal)
+    n = np.zeros(S * W)
+    n[live] = np.linalg.solve((np.eye(live.size) - P[np.ix_(live, live)]).T, aug.start[live])
+    arrivals = np.einsum("sw,swa,sat->tw", n.reshape(S, W), intra_policy, model.P)
+    arrivals[model.terminal] = 0.0
+    return arrivals, arrivals * termination
+
+
+def hallway_shares(arrivals: NDArray, terminations: NDArray, near: NDArray) -> dict[str, NDArray[np.float64]]:
+    """Per option ``[W]`` (and pooled over the options, a float): the share of its expected terminations, and of
+    its expected arrivals, in the states ``near`` (e.g. :func:`safevar.envs.four_rooms.hallway_states`). An option
+    that ends near hallways more than it passes them has a termination share above its arrival share; an option
+    that never terminates (or never runs) has NaN."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return {
+            "termination_share": terminations[near].sum(0) / terminations.sum(0),
+            "arrival_share": arrivals[near].sum(0) / arrivals.sum(0),
+            "termination_share_pooled": float(terminations[near].sum() / terminations.sum()),
+            "arrival_share_pooled": float(arrivals[near].sum() / arrivals.sum()),
+        }
+
+
 def flat_policy(intra_policy: NDArray) -> NDArray[np.float64]:
     """``pi(a|s, w)`` ``[S, W, A]`` as a policy ``[S * W, A]`` on :func:`option_model`'s states."""
     S, W, A = intra_policy.shape
