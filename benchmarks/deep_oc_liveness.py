@@ -40,6 +40,14 @@ VARIANTS = {  # one change at a time against the defaults (a-d, f-h), combinatio
     # controls: terminations not learned (fixed beta 0.1, mu on raw advantages); terminations learned 10x slower
     "j-fixed-beta0.1+raw-option-adv": "--termination-learning-rate 0 --initial-beta 0.1 --norm-option-adv false",
     "k-deliberation+tlr1e-5": "--deliberation-cost 0.1 --deliberation-reward true --termination-learning-rate 1e-5",
+    # after the table: a termination floor, then MOC's multi-updates alone and with the others
+    "l-floor0.1": "--termination-floor 0.1",
+    "l-floor0.05": "--termination-floor 0.05",
+    "m-multi1": "--option-multi-update 1",
+    "n-multi1+floor0.1": "--option-multi-update 1 --termination-floor 0.1",
+    "o-multi0.5": "--option-multi-update 0.5",
+    "p-multi1+deliberation": "--option-multi-update 1 --deliberation-cost 0.1 --deliberation-reward true",
+    "q-1option": "--options 1",  # the same code with one option (PPO with a termination head): the score's anchor
 }
 SMALL = ("summary.json", "sweep.json", "options.png", "option_usage.png", "score.png", "score_std.png")
 TRIAL_FILES = ("config.json", "metrics.csv", "episodes.csv")

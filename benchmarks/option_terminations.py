@@ -1,0 +1,71 @@
+"""Where the options end on Four Rooms, per trial: the share of their expected terminations and of their expected
+arrivals in the cells within one step of a hallway (exact, from the trial's final options as tables:
+:func:`safevar.tabular.option_model.termination_flow`, :func:`safevar.envs.four_rooms.hallway_states`).
+
+Options that end near hallways (the Option-Critic picture) end there more than they pass there: "ends" above
+"passes". Reads a tabular Safe OC run folder (``safevar train safe-oc``: the tables in ``returns.npz``) or a deep
+Safe OC run on Four Rooms (``safevar train deep-safe-oc --env safevar/FourRoomsOneHot-v0``: the figures in
+``summary.json``), and prints one markdown row per trial and a line per psi.
+
+    PYTHONPATH=src .venv/bin/python benchmarks/option_terminations.py RUN [RUN ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from safevar.envs.four_rooms import FourRoomsEnv, hallway_states
+from safevar.runs.deep_oc_four_rooms import HALLWAY_RADIUS
+from safevar.tabular.option_model import hallway_shares, termination_flow
+
+
+def tabular_rows(run: Path) -> list[tuple[float, int, float, float]]:
+    """``(psi, trial, ends, passes)`` of a tabular Safe OC run on the paper's map (its default)."""
+    arrays = np.load(run / "returns.npz")
+    model, near = FourRoomsEnv().model, hallway_states(radius=HALLWAY_RADIUS)
+    rows = []
+    for i, psis in enumerate(arrays["psi"]):
+        for k, psi in enumerate(psis):
+            tables = (arrays[name][i, k] for name in ("intra_policy", "termination", "option_policy"))
+            shares = hallway_shares(*termination_flow(model, *tables), near)
+            rows.append((float(psi), k, shares["termination_share_pooled"], shares["arrival_share_pooled"]))
+    return rows
+
+
+def deep_rows(run: Path) -> list[tuple[float, int, float, float]]:
+    """The same rows from a deep Safe OC run's summary.json."""
+    rows = []
+    for point in json.loads((run / "summary.json").read_text())["psi"]:
+        ends = point["hallway_termination_share_pooled_per_trial"]
+        passes = point["hallway_arrival_share_pooled_per_trial"]
+        rows += [(point["psi"], k, e, p) for k, (e, p) in enumerate(zip(ends, passes, strict=True))]
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    args = parser.parse_args()
+    print("| run | psi | trial | ends near hallways | passes near hallways | ends / passes |")
+    print("|---|---|---|---|---|---|")
+    summaries = []
+    for run in args.runs:
+        rows = tabular_rows(run) if (run / "returns.npz").exists() else deep_rows(run)
+        for psi, k, ends, passes in rows:
+            print(f"| {run.name} | {psi:g} | {k} | {ends:.3f} | {passes:.3f} | {ends / passes:.2f} |")
+        for psi in sorted({r[0] for r in rows}):
+            ratios = [r[2] / r[3] for r in rows if r[0] == psi]
+            above = sum(ratio > 1 for ratio in ratios)
+            summaries.append(
+                f"{run.name}, psi {psi:g}: ends / passes {np.mean(ratios):.2f} (mean of {len(ratios)} trials; "
+                f"{above} above 1)"
+            )
+    print("\n".join(["", *summaries]))
+
+
+if __name__ == "__main__":
+    main()
