@@ -48,6 +48,12 @@ VARIANTS = {  # one change at a time against the defaults (a-d, f-h), combinatio
     "o-multi0.5": "--option-multi-update 0.5",
     "p-multi1+deliberation": "--option-multi-update 1 --deliberation-cost 0.1 --deliberation-reward true",
     "q-1option": "--options 1",  # the same code with one option (PPO with a termination head): the score's anchor
+    # five more seeds (6-10) of the best so far and of the baseline, for 10 trials each
+    "m-multi1-seeds6-10": "--option-multi-update 1 --seed 6",
+    "a-baseline-seeds6-10": "--seed 6",
+    # plain gradient steps on the terminations (Adam's step is scale-free in eq. 6's advantage)
+    "r-termination-sgd0.01": "--termination-optimizer sgd --termination-learning-rate 0.01",
+    "r-termination-sgd0.1": "--termination-optimizer sgd --termination-learning-rate 0.1",
 }
 SMALL = ("summary.json", "sweep.json", "options.png", "option_usage.png", "score.png", "score_std.png")
 TRIAL_FILES = ("config.json", "metrics.csv", "episodes.csv")

@@ -438,3 +438,33 @@ def test_an_option_that_never_ran_learns_only_with_multi_updates():
 def test_multi_update_runs_and_repeats_bit_for_bit():
     config = dataclasses.replace(TINY, option_multi_update=1.0, psi=0.1)
     assert_same_run(train(config), train(config))
+
+
+# --------------------------------------------------------------- plain gradient steps for the terminations
+def test_sgd_buffers_step_lr_times_the_gradient_and_the_others_adams():
+    from safevar.deep.networks import BatchedAdam
+
+    nets = Networks(TINY, [1, 2], (3,), BOX)
+    before = [b.data.clone() for b in nets.buffers]
+    grads = [
+        torch.randn(b.data.shape, generator=torch.Generator().manual_seed(i))
+        for i, b in enumerate(nets.buffers)
+    ]
+    adam = BatchedAdam(nets.buffers, eps=1e-5)
+    mixed_nets = Networks(TINY, [1, 2], (3,), BOX)
+    mixed = BatchedAdam(mixed_nets.buffers, eps=1e-5, sgd=(1,))
+    adam.step(grads, [1e-3, 0.5, 1e-3])
+    mixed.step(grads, [1e-3, 0.5, 1e-3], np.array([True, False]))  # trial 1 inactive: nothing moves for it
+    torch.testing.assert_close(mixed_nets.buffers[1].data[0], before[1][0] - 0.5 * grads[1][0])
+    assert torch.equal(mixed_nets.buffers[1].data[1], before[1][1])
+    assert not mixed.exp_avg[1].any() and not mixed.exp_avg_sq[1].any()
+    torch.testing.assert_close(mixed_nets.buffers[0].data[0], nets.buffers[0].data[0])  # Adam's, as before
+    assert torch.equal(mixed_nets.buffers[0].data[1], before[0][1])
+
+
+def test_termination_optimizer_sgd_moves_only_the_termination_head_differently(tmp_path):
+    adam = train(dataclasses.replace(TINY, termination_learning_rate=0.01))
+    sgd = train(dataclasses.replace(TINY, termination_learning_rate=0.01, termination_optimizer="sgd"))
+    assert not torch.equal(adam.parameters["termination.head.bias"], sgd.parameters["termination.head.bias"])
+    with pytest.raises(ValueError, match="termination_optimizer must be one of adam, sgd"):
+        dataclasses.replace(TINY, termination_optimizer="rmsprop")

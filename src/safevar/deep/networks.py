@@ -191,13 +191,20 @@ class BatchedAdam:
     ``m <- lerp(m, g, 1 - b1)``, ``v <- b2 v + (1 - b2) g^2``,
     ``p <- p + (-lr / (1 - b1^t) * m) / (sqrt(v) / sqrt(1 - b2^t) + eps)``, element-wise, one buffer per network
     (each with its own learning rate). A trial that is not ``active`` keeps its parameters, moments and step.
+    The buffers named in ``sgd`` (indices) take plain gradient steps instead, ``p <- p - lr g`` (their moments stay
+    0): a step proportional to the gradient, where Adam's is scale-free.
     """
 
     def __init__(
-        self, buffers: Sequence[ParameterBuffer], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-5
+        self,
+        buffers: Sequence[ParameterBuffer],
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-5,
+        sgd: Sequence[int] = (),
     ) -> None:
         self.buffers = list(buffers)
         self.betas, self.eps = betas, eps
+        self.sgd = frozenset(sgd)
         self.exp_avg = [torch.zeros_like(b.data) for b in self.buffers]
         self.exp_avg_sq = [torch.zeros_like(b.data) for b in self.buffers]
         self.steps = np.zeros(self.buffers[0].trials, np.int64)
@@ -214,7 +221,12 @@ class BatchedAdam:
         # as torch.optim.Adam: the step -lr / (1 - b1^t) and sqrt(1 - b2^t) in double, applied as float32
         bc2_sqrt = torch.tensor([[math.sqrt(1 - b2 ** max(int(t), 1))] for t in steps])
         mask = None if active is None else torch.from_numpy(active)[:, None]
-        for buffer, m, v, g, lr in zip(self.buffers, self.exp_avg, self.exp_avg_sq, grads, lrs, strict=True):
+        for i, (buffer, m, v, g, lr) in enumerate(
+            zip(self.buffers, self.exp_avg, self.exp_avg_sq, grads, lrs, strict=True)
+        ):
+            if i in self.sgd:
+                buffer.data.add_(g if mask is None else torch.where(mask, g, 0.0), alpha=-lr)
+                continue
             step = torch.tensor([[-(lr / c)] for c in bc1])
             if mask is None:  # in place: the common case, a few passes over [K, P]
                 m.lerp_(g, 1 - b1)

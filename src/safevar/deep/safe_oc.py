@@ -25,7 +25,8 @@ default) they sit on the same torso as everything else (A2OC's one network); by 
 the same kind, as Safe PPO's critics: the variance critic then never moves the others, so ``psi = 0`` learns as the
 risk-neutral agent whatever sigma does. Parameters form three buffers with their own Adam moments, gradient clip and
 learning rate: the policies and ``Q`` (``learning_rate``, clipped together as PPO clips actor and critic), the
-terminations (``termination_learning_rate``), sigma (``sigma_learning_rate``).
+terminations (``termination_learning_rate``; plain gradient steps instead of Adam's with
+``termination_optimizer="sgd"``), sigma (``sigma_learning_rate``).
 
 Acting. When an episode starts (reset, or after the end of the last one) the env's option is drawn from
 ``mu(. | s_0)``; at every later state ``s_t`` the running option ``w_{t-1}`` terminates with probability
@@ -184,6 +185,7 @@ TORSOS = torsos.TORSO_KINDS  # ("mlp", "minatar", "nature"); "auto" picks one by
 USAGE_WARNING = 0.95  # one option with this share or more of an iteration's steps is logged
 BETA_SATURATION = 0.01  # mean termination probability below this or above 1 minus it is logged
 OPTION_ENTROPIES = ("mu", "combined")  # what option_ent_coef's bonus is the entropy of
+TERMINATION_OPTIMIZERS = ("adam", "sgd")  # how the termination head steps
 DEFAULT_HEAD_GAIN = 0.01  # the mu and termination heads' orthogonal gain when option_head_scale is 0
 
 log = logging.getLogger("safevar")
@@ -221,7 +223,13 @@ class Config(ppo.PPOConfig):
         "input / 255), or auto: nature for ALE ids, minatar for other image observations, mlp otherwise",
     )
     options: int = arg(4, "number of options")
-    termination_learning_rate: float = arg(1e-4, "Adam learning rate of the terminations; 0 freezes them")
+    termination_learning_rate: float = arg(1e-4, "learning rate of the terminations; 0 freezes them")
+    termination_optimizer: str = arg(
+        "adam",
+        "adam, or sgd: plain gradient steps on the termination head (lr x gradient), so that beta drifts in "
+        "proportion to eq. 6's advantage; Adam's step is scale-free, so a small but steady Q gap between the "
+        "options drives their betas to 0 and 1 at Adam's rate",
+    )
     option_ent_coef: float = arg(
         0.1, "entropy bonus of the policy over options mu (PPOC's 0.1; at 0.01 mu collapsed onto one option)"
     )
@@ -305,6 +313,11 @@ class Config(ppo.PPOConfig):
         check(
             not self.deliberation_reward or self.deliberation_cost > 0,
             "deliberation_reward=true charges deliberation_cost, which is 0: set deliberation_cost > 0",
+        )
+        check(
+            self.termination_optimizer in TERMINATION_OPTIMIZERS,
+            f"termination_optimizer must be one of {', '.join(TERMINATION_OPTIMIZERS)}, "
+            f"got {self.termination_optimizer!r}",
         )
         check(
             math.isfinite(self.option_multi_update) and 0 <= self.option_multi_update <= 1,
@@ -751,7 +764,8 @@ class _Trials(batch.Trials):
         super().__init__(configs, obs_shape, normalises_obs(config, obs_shape), names)
         self.w = config.options
         self.nets = Networks(config, [c.seed for c in configs], obs_shape, action_space)
-        self.optimizer = BatchedAdam(self.nets.buffers, eps=1e-5)
+        sgd = (self.nets.names.index("termination"),) if config.termination_optimizer == "sgd" else ()
+        self.optimizer = BatchedAdam(self.nets.buffers, eps=1e-5, sgd=sgd)
         self.psi = np.stack([c.psi_per_option for c in configs])  # [K, W]
         # With a std budget each trial's psi_w are its own multipliers, moved after each update (safevar.deep.budget);
         # with one budget per option, the returns after each option's initiations are tracked per env.
