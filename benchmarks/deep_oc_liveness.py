@@ -54,6 +54,10 @@ VARIANTS = {  # one change at a time against the defaults (a-d, f-h), combinatio
     # plain gradient steps on the terminations (Adam's step is scale-free in eq. 6's advantage)
     "r-termination-sgd0.01": "--termination-optimizer sgd --termination-learning-rate 0.01",
     "r-termination-sgd0.1": "--termination-optimizer sgd --termination-learning-rate 0.1",
+    "s-sgd0.1+deliberation0.1": "--termination-optimizer sgd --termination-learning-rate 0.1 "
+    "--deliberation-cost 0.1 --deliberation-reward true",
+    "s-sgd0.1+deliberation0.5": "--termination-optimizer sgd --termination-learning-rate 0.1 "
+    "--deliberation-cost 0.5 --deliberation-reward true",
 }
 SMALL = ("summary.json", "sweep.json", "options.png", "option_usage.png", "score.png", "score_std.png")
 TRIAL_FILES = ("config.json", "metrics.csv", "episodes.csv")
