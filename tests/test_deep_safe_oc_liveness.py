@@ -468,3 +468,17 @@ def test_termination_optimizer_sgd_moves_only_the_termination_head_differently(t
     assert not torch.equal(adam.parameters["termination.head.bias"], sgd.parameters["termination.head.bias"])
     with pytest.raises(ValueError, match="termination_optimizer must be one of adam, sgd"):
         dataclasses.replace(TINY, termination_optimizer="rmsprop")
+
+
+def test_log_prob_all_of_a_discrete_space_is_log_prob_per_option():
+    config = dataclasses.replace(TINY, options=3)
+    nets = Networks(config, [4], (3,), gym.spaces.Discrete(5))
+    gen = torch.Generator().manual_seed(6)
+    obs = torch.randn(1, 12, 3, generator=gen)
+    actions = torch.randint(0, 5, (1, 12), generator=gen).float()
+    with torch.no_grad():
+        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination)
+        every = nets.agent.log_prob_all(heads, actions)
+        for w in range(3):
+            options = torch.full((1, 12), w)
+            torch.testing.assert_close(every[..., w], nets.agent.log_prob(heads, options, actions))
