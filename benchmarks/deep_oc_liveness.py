@@ -58,6 +58,8 @@ VARIANTS = {  # one change at a time against the defaults (a-d, f-h), combinatio
     "--deliberation-cost 0.1 --deliberation-reward true",
     "s-sgd0.1+deliberation0.5": "--termination-optimizer sgd --termination-learning-rate 0.1 "
     "--deliberation-cost 0.5 --deliberation-reward true",
+    "s-sgd0.1+deliberation0.03": "--termination-optimizer sgd --termination-learning-rate 0.1 "
+    "--deliberation-cost 0.03 --deliberation-reward true",
 }
 SMALL = ("summary.json", "sweep.json", "options.png", "option_usage.png", "score.png", "score_std.png")
 TRIAL_FILES = ("config.json", "metrics.csv", "episodes.csv")
