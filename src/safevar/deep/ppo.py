@@ -244,25 +244,41 @@ def shuffled_minibatches(
             yield tuple(x[j] for x in picked)
 
 
+def normalised_advantages(advantages: torch.Tensor, config: Any) -> torch.Tensor:
+    """``[K, B]`` advantages normalised over each trial's minibatch when ``config.norm_adv``, else as they are."""
+    if not config.norm_adv:
+        return advantages
+    return (advantages - advantages.mean(1, keepdim=True)) / (advantages.std(1, keepdim=True) + 1e-8)
+
+
+def clipped_terms(log_ratio: torch.Tensor, advantages: torch.Tensor, config: Any) -> torch.Tensor:
+    """PPO's clipped surrogate per element (minimised), ``max(-A r, -A clip(r, 1 - eps, 1 + eps))`` with ``r =
+    exp(log_ratio)``; ``advantages`` broadcast against ``log_ratio``."""
+    eps = config.clip_coef
+    ratio = log_ratio.exp()
+    return torch.max(-advantages * ratio, -advantages * ratio.clamp(1 - eps, 1 + eps))
+
+
 def clipped_surrogate(log_ratio: torch.Tensor, advantages: torch.Tensor, config: Any) -> torch.Tensor:
     """PPO's clipped surrogate loss per trial ``[K]`` (minimised), the advantages normalised per minibatch when
     ``config.norm_adv``: ``mean(max(-A r, -A clip(r, 1 - eps, 1 + eps)))`` with ``r = exp(log_ratio)``."""
-    eps = config.clip_coef
-    ratio = log_ratio.exp()
-    adv = advantages
-    if config.norm_adv:
-        adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
-    return torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps)).mean(1)
+    return clipped_terms(log_ratio, normalised_advantages(advantages, config), config).mean(1)
+
+
+def value_errors(new: torch.Tensor, old: torch.Tensor, targets: torch.Tensor, config: Any) -> torch.Tensor:
+    """The squared error per element, clipped around the rollout's values when ``config.clip_vloss`` (CleanRL's:
+    the larger of the plain and the clipped error)."""
+    if config.clip_vloss:
+        eps = config.clip_coef
+        clipped = old + (new - old).clamp(-eps, eps)
+        return torch.max((new - targets) ** 2, (clipped - targets) ** 2)
+    return (new - targets) ** 2
 
 
 def value_loss(new: torch.Tensor, old: torch.Tensor, targets: torch.Tensor, config: Any) -> torch.Tensor:
     """Half the squared error per trial ``[K]``, clipped around the rollout's values when ``config.clip_vloss``
     (CleanRL's)."""
-    if config.clip_vloss:
-        eps = config.clip_coef
-        clipped = old + (new - old).clamp(-eps, eps)
-        return 0.5 * torch.max((new - targets) ** 2, (clipped - targets) ** 2).mean(1)
-    return 0.5 * ((new - targets) ** 2).mean(1)
+    return 0.5 * value_errors(new, old, targets, config).mean(1)
 
 
 def kl_and_clip(log_ratio: torch.Tensor, config: Any) -> dict[str, torch.Tensor]:

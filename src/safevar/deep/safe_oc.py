@@ -965,13 +965,8 @@ def weighted_surrogate(
     -A clip(r_w, 1 - eps, 1 + eps))``; ``log_ratio, weight``: ``[K, B, W]`` (``r_w`` includes the importance ratio),
     ``advantages``: ``[K, B]``, normalised per minibatch as :func:`safevar.deep.ppo.clipped_surrogate` does. With
     ``weight = onehot(w_t)`` it is that function on the running option's ratio."""
-    eps = config.clip_coef
-    ratio = log_ratio.exp()
-    adv = advantages
-    if config.norm_adv:
-        adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
-    adv = adv[..., None]
-    return (weight * torch.max(-adv * ratio, -adv * ratio.clamp(1 - eps, 1 + eps))).sum(-1).mean(1)
+    adv = ppo.normalised_advantages(advantages, config)[..., None]
+    return (weight * ppo.clipped_terms(log_ratio, adv, config)).sum(-1).mean(1)
 
 
 def weighted_value_loss(
@@ -979,12 +974,7 @@ def weighted_value_loss(
 ) -> torch.Tensor:
     """:func:`safevar.deep.ppo.value_loss` of every option at once, ``[K]``: ``new, old, weight`` ``[K, B, W]``,
     ``targets`` ``[K, B]`` (the running option's target serves every option, as in MOC)."""
-    targets = targets[..., None]
-    error = (new - targets) ** 2
-    if config.clip_vloss:
-        eps = config.clip_coef
-        error = torch.max(error, (old + (new - old).clamp(-eps, eps) - targets) ** 2)
-    return 0.5 * (weight * error).sum(-1).mean(1)
+    return 0.5 * (weight * ppo.value_errors(new, old, targets[..., None], config)).sum(-1).mean(1)
 
 
 def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Tensor]:
