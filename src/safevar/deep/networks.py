@@ -63,6 +63,13 @@ class BatchedLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight)
 
 
+def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, logstd: torch.Tensor) -> torch.Tensor:
+    """``log N(a; mean, exp(logstd)^2)`` of a diagonal Gaussian, summed over the last (action) axis; the three
+    arguments broadcast against each other."""
+    z = (actions - mean) * torch.exp(-logstd)
+    return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
 def orthogonal_init(layer: BatchedLinear, gain: float, generators: Sequence[torch.Generator]) -> None:
     """Orthogonal weights (gain ``gain``) and zero biases, trial k drawing from ``generators[k]`` only."""
     _, n_in, n_out = layer.weight.shape

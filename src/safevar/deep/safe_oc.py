@@ -146,6 +146,7 @@ from safevar.deep.networks import (
     BatchedAdam,
     BatchedLinear,
     ParameterBuffer,
+    gaussian_log_prob,
     orthogonal_init,
     pad_rows,
 )
@@ -337,6 +338,11 @@ class Config(ppo.PPOConfig):
         budget.check_config(self, columns=self.options)
 
     @property
+    def option_head_gain(self) -> float:
+        """The mu and termination heads' orthogonal gain: ``option_head_scale``, or :data:`DEFAULT_HEAD_GAIN`."""
+        return self.option_head_scale or DEFAULT_HEAD_GAIN
+
+    @property
     def psi_per_option(self) -> np.ndarray:
         """``psi_w`` for every option, ``[W]``."""
         psi = np.asarray(self.psi if isinstance(self.psi, tuple) else (self.psi,), float)
@@ -459,7 +465,7 @@ class Agent(nn.Module):
         self.intra = _head(generators, features, W * n_actions, 0.01)
         if continuous:
             self.actor_logstd = nn.Parameter(torch.zeros(len(generators), W, n_actions))
-        self.mu = _head(generators, features, W, config.option_head_scale or DEFAULT_HEAD_GAIN)
+        self.mu = _head(generators, features, W, config.option_head_gain)
         self.critic_torso = None if config.shared_torso else make_torso(kind, generators, obs_shape, hidden)
         self.q_head = _head(generators, features, W, 1.0)
 
@@ -479,17 +485,14 @@ class Agent(nn.Module):
         if not self.continuous:
             return out.log_softmax(-1).gather(-1, actions.long()[..., None]).squeeze(-1)
         logstd = self.actor_logstd[:, None].expand_as(heads.intra).gather(2, index).squeeze(2)
-        z = (actions - out) * torch.exp(-logstd)
-        return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return gaussian_log_prob(actions, out, logstd)
 
     def log_prob_all(self, heads: Heads, actions: torch.Tensor) -> torch.Tensor:
         """``log pi_w(a | s)`` of the given actions under every option, ``[K, n, W]``."""
         if not self.continuous:
             index = actions.long()[..., None, None].expand(*actions.shape[:2], self.options, 1)
             return heads.intra.log_softmax(-1).gather(-1, index).squeeze(-1)
-        logstd = self.actor_logstd[:, None]  # [K, 1, W, A]
-        z = (actions[:, :, None] - heads.intra) * torch.exp(-logstd)
-        return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return gaussian_log_prob(actions[:, :, None], heads.intra, self.actor_logstd[:, None])  # [K, 1, W, A]
 
     def entropy(self, heads: Heads, options: torch.Tensor) -> torch.Tensor:
         """Entropy of the given options' policies, averaged over the rows, ``[K]``."""
@@ -553,8 +556,8 @@ class Networks:
         self.agent = Agent(config, generators, obs_shape, n_actions, continuous)
         features = self.agent.torso.features
         self.termination = Termination(
-            generators, features, config.options, config.initial_beta,
-            config.option_head_scale or DEFAULT_HEAD_GAIN, config.termination_floor,
+            generators, features, config.options, config.initial_beta, config.option_head_gain,
+            config.termination_floor,
         )  # fmt: skip
         # Built last, so that it never changes the others' initialisation.
         self.sigma = (

@@ -115,7 +115,7 @@ from safevar.deep.checkpoint import CHECKPOINT_NAME
 from safevar.deep.envs import Snapshot, make_env
 from safevar.deep.envs import make_vector_env as _make_vector_env
 from safevar.deep.evaluation import episode_quotas, fresh_episode_returns
-from safevar.deep.networks import BatchedAdam, ParameterBuffer, mlp, pad_rows
+from safevar.deep.networks import BatchedAdam, ParameterBuffer, gaussian_log_prob, mlp, pad_rows
 from safevar.deep.normalise import RunningMeanStd, normalise_obs
 from safevar.deep.wrappers import with_action_noise
 from safevar.finite import NonFiniteError, first_non_finite
@@ -284,9 +284,7 @@ class Agent(nn.Module):
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``log pi(a | s)``, ``[K, n]``."""
         mean = self.actor_mean(obs)
-        logstd = self.actor_logstd.expand_as(mean)
-        z = (actions - mean) * torch.exp(-logstd)
-        return (-0.5 * z * z - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return gaussian_log_prob(actions, mean, self.actor_logstd.expand_as(mean))
 
     def entropy(self) -> torch.Tensor:
         """``[K]``."""
