@@ -129,17 +129,17 @@ def table(runs: list[Path]) -> str:
 def draw_options(run: Path, path: Path) -> None:
     """The runner's options.png (:func:`safevar.runs.deep_safe_oc_run.options_figure`) from the trial CSVs."""
     from safevar.io import save_figure
-    from safevar.runs.deep_safe_oc_run import load_column, load_usage, options_figure
+    from safevar.runs.deep_safe_oc_run import load_columns, options_figure
 
     lives = {}
     for folder in sorted(run.glob("psi-*")):
         trials = sorted(folder.glob("trial-*"))
         options = len([c for c in read_table(trials[0] / "metrics.csv")[0] if c.startswith("usage_option_")])
-        length = min(len(load_column(t, "global_step")) for t in trials)
-        steps = load_column(trials[0], "global_step")[:length]
-        usage = np.stack([load_usage(t, options)[:length] for t in trials])
-        duration = np.stack([load_column(t, "mean_option_duration")[:length] for t in trials])
-        lives[folder.name] = (steps, usage, duration)
+        names = ["global_step", "mean_option_duration", *(f"usage_option_{w}" for w in range(options))]
+        columns = [load_columns(t, names, optional=names[:2]) for t in trials]  # one read each
+        length = min(len(c) for c in columns)
+        columns = np.stack([c[:length] for c in columns])  # [trials, iterations, names]
+        lives[folder.name] = (columns[0, :, 0], columns[..., 2:], columns[..., 1])
     path.parent.mkdir(parents=True, exist_ok=True)
     save_figure(options_figure(lives, run.name), path, dpi=100)
 

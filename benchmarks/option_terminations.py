@@ -1,6 +1,6 @@
 """Where the options end on Four Rooms, per trial: the share of their expected terminations and of their expected
 arrivals in the cells within one step of a hallway (exact, from the trial's final options as tables:
-:func:`safevar.tabular.option_model.termination_flow`, :func:`safevar.envs.four_rooms.hallway_states`).
+:func:`safevar.runs.deep_oc_four_rooms.hallway_figures`, the deep runs' own).
 
 Options that end near hallways (the Option-Critic picture) end there more than they pass there: "ends" above
 "passes". Reads a tabular Safe OC run folder (``safevar train safe-oc``: the tables in ``returns.npz``) or a deep
@@ -18,21 +18,27 @@ from pathlib import Path
 
 import numpy as np
 
-from safevar.envs.four_rooms import FourRoomsEnv, hallway_states
-from safevar.runs.deep_oc_four_rooms import HALLWAY_RADIUS
-from safevar.tabular.option_model import hallway_shares, termination_flow
+from safevar.envs.four_rooms import FourRoomsEnv
+from safevar.runs.deep_oc_four_rooms import hallway_figures
 
 
 def tabular_rows(run: Path) -> list[tuple[float, int, float, float]]:
     """``(psi, trial, ends, passes)`` of a tabular Safe OC run on the paper's map (its default)."""
     arrays = np.load(run / "returns.npz")
-    model, near = FourRoomsEnv().model, hallway_states(radius=HALLWAY_RADIUS)
+    env = FourRoomsEnv()
     rows = []
     for i, psis in enumerate(arrays["psi"]):
         for k, psi in enumerate(psis):
-            tables = (arrays[name][i, k] for name in ("intra_policy", "termination", "option_policy"))
-            shares = hallway_shares(*termination_flow(model, *tables), near)
-            rows.append((float(psi), k, shares["termination_share_pooled"], shares["arrival_share_pooled"]))
+            tables = {name: arrays[name][i, k] for name in ("intra_policy", "termination", "option_policy")}
+            shares = hallway_figures(env.model, env.layout, tables)
+            rows.append(
+                (
+                    float(psi),
+                    k,
+                    shares["hallway_termination_share_pooled"],
+                    shares["hallway_arrival_share_pooled"],
+                )
+            )
     return rows
 
 

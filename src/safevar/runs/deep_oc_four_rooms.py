@@ -133,24 +133,21 @@ def exact_figures(model: TabularModel, options: dict[str, np.ndarray], gamma: fl
 HALLWAY_RADIUS = 1  # "near a hallway": a hallway cell or a free cell next to one
 
 
-def hallway_figures(env: FourRooms, options: dict[str, np.ndarray]) -> dict[str, np.ndarray | float]:
+def hallway_figures(model: TabularModel, layout: str, options: dict[str, np.ndarray]) -> dict[str, Any]:
     """Where one trial's options end, exactly (:func:`safevar.tabular.option_model.termination_flow`): per option
     the share of its expected terminations, and of its expected arrivals, in the cells within
-    :data:`HALLWAY_RADIUS` of a hallway (:func:`safevar.envs.four_rooms.hallway_states`), and both pooled over the
-    options; NaN where the options may never reach the goal."""
+    :data:`HALLWAY_RADIUS` of a hallway of ``layout`` (:func:`safevar.envs.four_rooms.hallway_states`), and both
+    pooled over the options (keys ``hallway_<name>`` of :func:`~safevar.tabular.option_model.hallway_shares`); NaN
+    where the options may never reach the goal. ``options``: the tables of :func:`options_of`."""
     from safevar.envs.four_rooms import hallway_states
     from safevar.tabular.option_model import hallway_shares, termination_flow
 
+    tables = (options["intra_policy"], options["termination"], options["option_policy"])
     try:
-        flow = termination_flow(
-            env.model, options["intra_policy"], options["termination"], options["option_policy"]
-        )
-        shares = hallway_shares(*flow, hallway_states(env.layout, HALLWAY_RADIUS))
+        flow = termination_flow(model, *tables)
     except np.linalg.LinAlgError:
-        width = options["termination"].shape[1]
-        nan = np.full(width, np.nan)
-        shares = {"termination_share": nan, "arrival_share": nan, "termination_share_pooled": np.nan,
-                  "arrival_share_pooled": np.nan}  # fmt: skip
+        flow = (np.full(tables[1].shape, np.nan), np.full(tables[1].shape, np.nan))
+    shares = hallway_shares(*flow, hallway_states(layout, HALLWAY_RADIUS))
     return {f"hallway_{name}": value for name, value in shares.items()}
 
 
@@ -169,7 +166,7 @@ def job_arrays(
     from safevar.tabular.rollouts import sample_option_rollouts
 
     exact = [exact_figures(env.model, t, gamma) for t in tables]
-    hallways = [hallway_figures(env, t) for t in tables]
+    hallways = [hallway_figures(env.model, env.layout, t) for t in tables]
     rollouts = [
         sample_option_rollouts(
             env.model,

@@ -44,6 +44,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,29 +77,38 @@ def job_arrays(
 ) -> dict[str, np.ndarray]:
     """Each trial's option usage, mean option duration and option-action divergence per iteration; on Four Rooms
     the final options evaluated exactly and sampled (:func:`.deep_oc_four_rooms.checkpoint_arrays`)."""
-    usage = [load_usage(path, config.options) for path in paths]
-    arrays = {"option_usage": np.stack([u[:length] for u in usage])}  # [trials, iterations, options]
-    for key, column in (
-        ("option_duration", "mean_option_duration"),
-        ("option_divergence", "option_action_divergence"),
-    ):
-        arrays[key] = np.stack([load_column(path, column)[:length] for path in paths])  # [trials, iterations]
+    usage_names = [f"usage_option_{w}" for w in range(config.options)]
+    later = ["mean_option_duration", "option_action_divergence"]
+    columns = np.stack([load_columns(path, usage_names + later, optional=later)[:length] for path in paths])
+    arrays = {
+        "option_usage": columns[..., : config.options],  # [trials, iterations, options]
+        "option_duration": columns[..., -2],  # [trials, iterations]
+        "option_divergence": columns[..., -1],
+    }
     rooms = deep_oc_four_rooms.four_rooms_env(config.env, config.max_episode_steps)
     if rooms is not None:
         arrays.update(deep_oc_four_rooms.checkpoint_arrays(paths, rooms, configs))
     return arrays
 
 
+def load_columns(directory: Path, names: Sequence[str], optional: Collection[str] = ()) -> np.ndarray:
+    """``[iterations, len(names)]``: the named columns of ``metrics.csv``, read once; a name in ``optional`` that
+    the file lacks (a column added after the run) is NaN throughout, any other missing name raises ValueError."""
+    header, metrics = read_table(directory / "metrics.csv")
+    missing = np.full(len(metrics), np.nan)
+    return np.stack(
+        [missing if n in optional and n not in header else metrics[:, header.index(n)] for n in names], axis=1
+    )
+
+
 def load_usage(directory: Path, options: int) -> np.ndarray:
     """``[iterations, options]``: each option's share of the steps per iteration, from ``metrics.csv``."""
-    header, metrics = read_table(directory / "metrics.csv")
-    return np.stack([metrics[:, header.index(f"usage_option_{w}")] for w in range(options)], axis=1)
+    return load_columns(directory, [f"usage_option_{w}" for w in range(options)])
 
 
 def load_column(directory: Path, name: str) -> np.ndarray:
     """``[iterations]``: one column of ``metrics.csv`` (NaN throughout if the file has no such column)."""
-    header, metrics = read_table(directory / "metrics.csv")
-    return metrics[:, header.index(name)] if name in header else np.full(len(metrics), np.nan)
+    return load_columns(directory, [name], optional=[name])[:, 0]
 
 
 def final_option_usage(
