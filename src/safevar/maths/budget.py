@@ -19,9 +19,8 @@ from typing import Any
 MEAN, SECOND, WEIGHT = 0, 1, 2
 MOMENTS = 3
 TOLERANCE = 1.05  # the "within 1.05 B" share of the tabular summaries
-DEEP_TOLERANCE = (
-    1.1  # the deep summaries' "within 1.1 B" share (100 test episodes a trial are a noisier estimate)
-)
+# the deep summaries' "within 1.1 B" share (100 test episodes a trial are a noisier estimate)
+DEEP_TOLERANCE = 1.1
 
 
 def budgets(config: Any) -> tuple[float, ...]:

@@ -177,9 +177,7 @@ class TabularFamily:
             **pack(rollouts, "rollouts."),
             "seconds": np.array(result.seconds),
         }
-        if budget.budgeted(
-            config
-        ):  # what safevar report's budget table reads: each trial's exact std against B
+        if budget.budgeted(config):  # what safevar report's budget table reads: each trial's exact std vs B
             arrays.update(budget.report_arrays(self.hooks.summarise(result, rollouts), config))
         return arrays, {}
 

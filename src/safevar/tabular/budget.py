@@ -265,17 +265,12 @@ def exact_option_returns(model: TabularModel, intra_policy, termination, option_
         ev = exact.evaluate(aug, flat, gamma, visitation=False)
     except ValueError:
         return nan, nan.copy(), nan.copy()
-    live = ~aug.terminal
-    P_pi = np.einsum("za,zay->zy", flat, aug.P)
-    P_live = P_pi[np.ix_(live, live)]
     try:
-        visits_live = np.linalg.solve((np.eye(int(live.sum())) - P_live).T, aug.start[live])
+        visits = option_model.pair_visits(aug, flat)
     except np.linalg.LinAlgError:
         return nan, nan.copy(), nan.copy()
-    if not np.all(np.isfinite(visits_live)):
+    if not np.all(np.isfinite(visits)):
         return nan, nan.copy(), nan.copy()
-    visits = np.zeros(S * W)
-    visits[live] = visits_live
     # arrivals[s]: the expected entries into s per episode whose running option then terminates there
     entries = np.einsum("za,zat->zt", flat, np.repeat(model.P, W, axis=0))  # z = s * W + w: P(s'|s, a) per z
     running = np.tile(np.arange(W), S)

@@ -40,6 +40,18 @@ def option_model(model: TabularModel, termination: NDArray, option_policy: NDArr
     )
 
 
+def pair_visits(aug: TabularModel, policy: NDArray) -> NDArray[np.float64]:
+    """The expected visits per episode of each pair ``z = s * W + w`` of :func:`option_model`'s chain under the
+    flat policy ``policy`` (:func:`flat_policy`), ``[S * W]``, 0 at terminal pairs, without the time limit: one
+    linear solve, ``n_live (I - P_live) = start_live``; raises ``LinAlgError`` where the options need not end an
+    episode and the system is singular (it may also return non-finite values there)."""
+    live = ~aug.terminal
+    P_live = np.einsum("za,zay->zy", policy, aug.P)[np.ix_(live, live)]
+    visits = np.zeros(aug.P.shape[0])
+    visits[live] = np.linalg.solve((np.eye(int(live.sum())) - P_live).T, aug.start[live])
+    return visits
+
+
 def termination_flow(
     model: TabularModel, intra_policy: NDArray, termination: NDArray, option_policy: NDArray
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -49,11 +61,7 @@ def termination_flow(
     option terminates). With ``n(s, w)`` the expected visits of :func:`option_model`'s pairs,
     ``arrivals[s', w] = sum_{s, a} n(s, w) pi_w(a | s) P(s' | s, a)``."""
     S, W, _ = intra_policy.shape
-    aug = option_model(model, termination, option_policy)
-    P = np.einsum("za,zay->zy", flat_policy(intra_policy), aug.P)
-    live = np.flatnonzero(~aug.terminal)
-    n = np.zeros(S * W)
-    n[live] = np.linalg.solve((np.eye(live.size) - P[np.ix_(live, live)]).T, aug.start[live])
+    n = pair_visits(option_model(model, termination, option_policy), flat_policy(intra_policy))
     arrivals = np.einsum("sw,swa,sat->tw", n.reshape(S, W), intra_policy, model.P)
     arrivals[model.terminal] = 0.0
     return arrivals, arrivals * termination
