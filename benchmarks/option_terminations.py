@@ -46,6 +46,8 @@ def deep_rows(run: Path) -> list[tuple[float, int, float, float]]:
     """The same rows from a deep Safe OC run's summary.json."""
     rows = []
     for point in json.loads((run / "summary.json").read_text())["psi"]:
+        if "hallway_termination_share_pooled_per_trial" not in point:
+            continue
         ends = point["hallway_termination_share_pooled_per_trial"]
         passes = point["hallway_arrival_share_pooled_per_trial"]
         rows += [(point["psi"], k, e, p) for k, (e, p) in enumerate(zip(ends, passes, strict=True))]
@@ -60,7 +62,11 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     summaries = []
     for run in args.runs:
+        if not (run / "returns.npz").is_file() and not (run / "summary.json").is_file():
+            parser.error(f"{run}: neither a tabular Safe OC run (returns.npz) nor a deep run (summary.json)")
         rows = tabular_rows(run) if (run / "returns.npz").exists() else deep_rows(run)
+        if not rows:
+            parser.error(f"{run}: no hallway figures (not a Four Rooms run, or written before them)")
         for psi, k, ends, passes in rows:
             print(f"| {run.name} | {psi:g} | {k} | {ends:.3f} | {passes:.3f} | {ends / passes:.2f} |")
         for psi in sorted({r[0] for r in rows}):
