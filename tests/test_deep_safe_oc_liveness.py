@@ -22,7 +22,9 @@ from safevar.deep.safe_oc import (  # noqa: E402
     losses,
     multi_update_weights,
     switch_costs,
+    termination_margins,
     train,
+    train_batch,
     weighted_surrogate,
     weighted_value_loss,
 )
@@ -482,3 +484,99 @@ def test_log_prob_all_of_a_discrete_space_is_log_prob_per_option():
         for w in range(3):
             options = torch.full((1, 12), w)
             torch.testing.assert_close(every[..., w], nets.agent.log_prob(heads, options, actions))
+
+
+# ------------------------------------------------------------------- a target termination rate per option
+def test_termination_margins_by_hand():
+    logit = lambda p: np.log(p / (1 - p))  # noqa: E731
+    margins = np.array([[0.0, 0.2], [-0.1, 0.5]])
+    beta = np.array([[0.5, 0.02], [np.nan, 0.1]])  # trial 1's option 0 entered no state: its margin stays
+    out = termination_margins(margins, beta, target=0.1, gain=0.5)
+    expected = [[0.5 * (0 - logit(0.1)), 0.5 * (logit(0.02) - logit(0.1))], [-0.1, 0.0]]
+    np.testing.assert_allclose(out, expected, atol=1e-12)
+    assert (
+        out[0, 0] > 0 > out[0, 1]
+    )  # ends too often: a positive margin (beta pushed down); too rarely: negative
+    assert np.isfinite(termination_margins(margins, np.array([[0.0, 1.0], [0.5, 0.5]]), 0.1, 1.0)).all()
+
+
+def _captured_terminations(monkeypatch, config):
+    """Train ``config`` two iterations; return the result and what the termination loss weighed at the second
+    update, with the samples' entering options and whether they were carried (trial-major ``[K, T E]``)."""
+    seen = []
+    update = safe_oc._update
+
+    def spy(config, state, lrs, data):
+        seen.append((data.termination.numpy().copy(), data.previous.numpy(), data.carried.numpy()))
+        return update(config, state, lrs, data)
+
+    monkeypatch.setattr(safe_oc, "_update", spy)
+    result = train(dataclasses.replace(config, total_steps=2 * config.num_steps * config.num_envs))
+    return result, seen[1]
+
+
+def test_termination_target_adds_each_options_margin_where_it_entered(monkeypatch):
+    tau, gain = 0.05, 2.0
+    plain, (base, previous, carried) = _captured_terminations(monkeypatch, TINY)
+    target = dataclasses.replace(TINY, termination_target=tau, termination_target_gain=gain)
+    result, (shifted, previous_t, carried_t) = _captured_terminations(monkeypatch, target)
+    # the margins start at 0, so the first update and the second rollout are the plain run's
+    np.testing.assert_array_equal(previous_t, previous)
+    np.testing.assert_array_equal(carried_t, carried)
+    beta = np.stack([plain.metrics[f"beta_option_{w}"][0] for w in range(2)])  # iteration 1, trial 0
+    xi = gain * (np.log(beta / (1 - beta)) - np.log(tau / (1 - tau)))
+    np.testing.assert_allclose(
+        [result.metrics[f"termination_margin_option_{w}"][0] for w in range(2)], xi, rtol=1e-12
+    )
+    assert np.all(xi > 0)  # betas start at 0.5, above the target: both margins rise
+    expected = base[0] + np.where(carried[0], xi[previous[0]], 0.0)
+    np.testing.assert_allclose(shifted[0], expected, rtol=1e-6, atol=1e-6)
+    assert carried[0].any() and (previous[0] == 0).any() and (previous[0] == 1).any()
+    assert "termination_margin_option_0" not in plain.metrics  # other runs' columns stay as they were
+
+
+def test_a_termination_target_moves_beta_towards_it():
+    config = dataclasses.replace(
+        TINY, termination_learning_rate=0.01, total_steps=1024, termination_target_gain=5.0
+    )
+    low = train(dataclasses.replace(config, termination_target=0.02))
+    high = train(dataclasses.replace(config, termination_target=0.9))
+    for w in range(2):  # measured: 0.21 / 0.26 against 0.57 / 0.56 (both start at 0.5)
+        assert high.metrics[f"beta_option_{w}"][-1] > low.metrics[f"beta_option_{w}"][-1] + 0.2
+        assert (
+            high.metrics[f"termination_margin_option_{w}"][-1]
+            < 0
+            < low.metrics[f"termination_margin_option_{w}"][-1]
+        )
+
+
+def test_a_killed_run_with_a_termination_target_resumes_to_the_same_numbers(tmp_path):
+    from safevar.deep.checkpoint import CHECKPOINT_NAME
+
+    config = dataclasses.replace(TINY, termination_target=0.1, termination_target_gain=1.0, total_steps=384)
+    configs = [config, dataclasses.replace(config, seed=2)]
+    whole = train_batch(configs)
+    dirs = [tmp_path / f"trial-{k}" for k in range(2)]
+    train_batch(configs, run_dirs=dirs, max_iterations=2)
+    assert "termination_margins" in safe_oc.load_checkpoint(dirs[0] / CHECKPOINT_NAME)
+    for a, b in zip(whole, train_batch(configs, run_dirs=dirs, resume=True), strict=True):
+        assert_same_run(a, b)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"termination_target": 1.0}, r"termination_target must be in \[0, 1\)"),
+        ({"termination_target": -0.1}, r"termination_target must be in \[0, 1\)"),
+        ({"termination_target": float("nan")}, r"termination_target must be in \[0, 1\)"),
+        ({"termination_target_gain": 0.0}, "termination_target_gain must be a finite number > 0"),
+        (
+            {"termination_target": 0.1, "termination_learning_rate": 0.0},
+            "termination_target needs learned terminations",
+        ),
+    ],
+)
+def test_config_rejects_bad_termination_targets_with_one_line(changes, message):
+    with pytest.raises(ValueError, match=message) as info:
+        dataclasses.replace(TINY, **changes)
+    assert "\n" not in str(info.value)

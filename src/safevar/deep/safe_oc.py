@@ -66,7 +66,11 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
   draws, the same option included: the cost is that of consulting mu, and eq. 6's margin is the gradient of its
   expectation ``cost * beta``; episode starts are not charged) subtracts ``deliberation_cost`` from the reward of
   the step that entered the state, in normalised-reward units, as PPOC subtracts it at each termination
-  (:func:`switch_costs`; the raw returns, the score and the return normaliser never see it);
+  (:func:`switch_costs`; the raw returns, the score and the return normaliser never see it); with
+  ``termination_target`` tau each option's margin is also xi_w, set after each update to
+  ``termination_target_gain (logit mean beta_w - logit tau)`` (:func:`termination_margins`, the mean over the states
+  w entered in the rollout), so that every option ends at a mean rate near tau while where it ends stays learned: against the
+  HalfCheetah asymmetry, where the option with the higher Q learns never to end and the other to end at once;
 * policy over options (eq. 7): the loss ``-c(s_t) sum_w' mu(w' | s_t) (X(s_t, w') - sum_v mu_old(v | s_t) X(s_t,
   v))`` with ``X = Q - psi_w' sigma`` (the all-options form; the baseline does not change the gradient),
   ``c = beta(s_t, w_{t-1})`` where the running option may terminate and ``c = 1`` at an episode start (where mu is
@@ -257,6 +261,16 @@ class Config(ppo.PPOConfig):
         "~1/f steps on average, so mu is consulted at least that often (against the termination asymmetry of the "
         "HalfCheetah diagnosis, where the option with the higher Q learns never to end); 0: none",
     )
+    termination_target: float = arg(
+        0.0,
+        "a target termination probability tau in [0, 1) for every option: option w's margin xi_w in eq. 6 is set "
+        "after each update to termination_target_gain x (logit of w's mean beta at the states it entered - logit "
+        "tau), so that no option learns never to end while another learns to end at once (the HalfCheetah "
+        "asymmetry); where each option ends stays learned. 0: off",
+    )
+    termination_target_gain: float = arg(
+        1.0, "termination_target's margin per unit of logit error, in normalised-reward units (> 0)"
+    )
     option_head_scale: float = arg(
         0.0,
         "orthogonal gain of the mu and termination heads' weights (biases: 0 and logit(initial_beta)); DAC's "
@@ -310,6 +324,18 @@ class Config(ppo.PPOConfig):
         check(
             math.isfinite(self.termination_floor) and 0 <= self.termination_floor < 1,
             f"termination_floor must be in [0, 1), got {self.termination_floor}",
+        )
+        check(
+            math.isfinite(self.termination_target) and 0 <= self.termination_target < 1,
+            f"termination_target must be in [0, 1), got {self.termination_target}",
+        )
+        check(
+            math.isfinite(self.termination_target_gain) and self.termination_target_gain > 0,
+            f"termination_target_gain must be a finite number > 0, got {self.termination_target_gain}",
+        )
+        check(
+            not self.termination_target or (self.termination_learning_rate > 0 and self.learn_options),
+            "termination_target needs learned terminations (termination_learning_rate > 0, learn_options=true)",
         )
         check(
             not self.deliberation_reward or self.deliberation_cost > 0,
@@ -704,6 +730,21 @@ def switch_costs(
     return cost * np.where(terminated, 0.0, charged)
 
 
+def termination_margins(margins: np.ndarray, beta: np.ndarray, target: float, gain: float) -> np.ndarray:
+    """``termination_target``'s margins, ``xi_w = gain (logit beta_w - logit target)``, ``[..., W]``.
+
+    ``beta``: each option's mean termination probability at the states it entered in the rollout (NaN where it
+    entered none: its margin stays as ``margins``; ``beta`` is clipped to [1e-6, 1 - 1e-6]). A margin xi_w adds to
+    eq. 6's advantage of option w, so a positive one lowers its beta everywhere and a negative one raises it: an
+    option that ends more often than ``target`` gets a positive margin, one that ends less often a negative one.
+    Proportional in the logit, not a running sum: a multiplier that sums ``beta_w - target`` (tried first) overshot
+    on HalfCheetah, grew to ~5 while the betas fell from 0.5, then took ~100 iterations to come back while one option
+    stopped ending (beta 0.007 against a target of 0.05)."""
+    b = np.clip(beta, 1e-6, 1.0 - 1e-6)
+    error = np.log(b) - np.log1p(-b) - (math.log(target) - math.log1p(-target))
+    return np.where(np.isfinite(beta), gain * error, margins)
+
+
 # --------------------------------------------------------------------------------------------------- training
 def multi_update_weights(
     beta: np.ndarray,
@@ -764,6 +805,10 @@ class _Trials(batch.Trials):
         config = configs[0]
         budgets = budget.budgets(config)
         names = metric_names(config.options) + (budget.metric_names(len(budgets)) if budgets else ())
+        if (
+            config.termination_target
+        ):  # only then, so that other runs' metrics.csv and checkpoints stay as they were
+            names += tuple(f"termination_margin_option_{w}" for w in range(config.options))
         super().__init__(configs, obs_shape, normalises_obs(config, obs_shape), names)
         self.w = config.options
         self.nets = Networks(config, [c.seed for c in configs], obs_shape, action_space)
@@ -777,6 +822,8 @@ class _Trials(batch.Trials):
         self.initiations = budget.Initiations(self.k, self.e, self.w) if per_option else None
         self.option = np.zeros((self.k, self.e), np.int64)  # the option that entered the current state
         self.new_episode = np.ones((self.k, self.e), bool)  # the current state starts an episode
+        # with termination_target, each option's eq. 6 margin xi_w [K, W] (termination_margins)
+        self.margins = np.zeros((self.k, self.w)) if config.termination_target else None
         self.warned: list[set[str]] = [set() for _ in configs]
 
     def save(self, k: int) -> dict[str, Any]:
@@ -788,6 +835,8 @@ class _Trials(batch.Trials):
             records["budget"] = self.multipliers.save(k)
         if self.initiations is not None:
             records["initiations"] = self.initiations.save(k)
+        if self.margins is not None:
+            records["termination_margins"] = self.margins[k].tolist()
         return records
 
     def load(self, k: int, ckpt: dict[str, Any]) -> None:
@@ -803,6 +852,12 @@ class _Trials(batch.Trials):
             self.psi[k] = self.multipliers.psi[k]
         if self.initiations is not None:
             self.initiations.load(k, ckpt["initiations"])
+        if self.margins is not None:
+            if "termination_margins" not in ckpt:
+                raise ValueError(
+                    "the checkpoint has no termination margins: it was written without termination_target"
+                )
+            self.margins[k] = np.asarray(ckpt["termination_margins"], float)
 
     def parameters(self, k: int) -> dict[str, torch.Tensor]:
         return {f"{net}.{n}": t for net, state in self.nets.trial_state(k).items() for n, t in state.items()}
@@ -1119,6 +1174,11 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         q_t[:-1], sigma_t[:-1], beta_t[:-1], mu_t[:-1], previous, carried, state.psi[None, :, None, :],
         config.deliberation_cost,
     )  # fmt: skip
+    if (
+        state.margins is not None
+    ):  # termination_target: option w_{t-1}'s own margin xi_w, where it entered s_t
+        xi = state.margins[np.arange(k_trials)[None, :, None], previous]
+        heads_t["termination"] = heads_t["termination"] + np.where(carried, xi, 0.0)
 
     def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E, ...] -> [K, T * E, ...] float32
         x = np.ascontiguousarray(np.moveaxis(x, 0, 1), np.float32)
@@ -1161,11 +1221,16 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         )
         stats.update(budget.step_all(state.multipliers, per_trial))
         state.psi[:] = state.multipliers.psi
-    return {
-        **stats,
-        **option_diagnostics(rollout, beta_t[:-1], mu_t[:-1]),
-        "option_action_divergence": divergence,
-    }
+    diagnostics = option_diagnostics(rollout, beta_t[:-1], mu_t[:-1])
+    if (
+        state.margins is not None
+    ):  # the multipliers' step, after the update: the margins of the next iteration
+        measured = np.stack([diagnostics[f"beta_option_{w}"] for w in range(state.w)], -1)  # [K, W]
+        state.margins = termination_margins(
+            state.margins, measured, config.termination_target, config.termination_target_gain
+        )
+        stats.update({f"termination_margin_option_{w}": state.margins[:, w].copy() for w in range(state.w)})
+    return {**stats, **diagnostics, "option_action_divergence": divergence}
 
 
 def action_divergence(intra: np.ndarray, log_std: np.ndarray | None) -> np.ndarray:
