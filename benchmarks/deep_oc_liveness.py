@@ -60,6 +60,11 @@ VARIANTS = {  # one change at a time against the defaults (a-d, f-h), combinatio
     "--deliberation-cost 0.5 --deliberation-reward true",
     "s-sgd0.1+deliberation0.03": "--termination-optimizer sgd --termination-learning-rate 0.1 "
     "--deliberation-cost 0.03 --deliberation-reward true",
+    # a target termination rate per option (each option's eq. 6 margin from its own mean beta)
+    "v-target0.05-gain1": "--termination-target 0.05 --termination-target-gain 1",
+    "v-target0.05-gain5": "--termination-target 0.05 --termination-target-gain 5",
+    "v-target0.02-gain1": "--termination-target 0.02 --termination-target-gain 1",
+    "v-target0.1-gain1": "--termination-target 0.1 --termination-target-gain 1",
 }
 SMALL = ("summary.json", "sweep.json", "options.png", "option_usage.png", "score.png", "score_std.png")
 TRIAL_FILES = ("config.json", "metrics.csv", "episodes.csv")
