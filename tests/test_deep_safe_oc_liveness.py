@@ -308,6 +308,19 @@ def test_cli_writes_per_trial_option_usage_and_the_options_figure(tmp_path, caps
         assert f"{row['live_trials']} of 2 trials keep every option" in printed
 
 
+def test_one_option_prints_no_liveness_line(tmp_path, capsys):
+    from safevar.cli import main
+
+    argv = [
+        "train", "deep-safe-oc", "--env", "CartPole-v1", "--psi", "0", "--trials", "2", "--out", str(tmp_path / "run"),
+        "--options", "1", "--total-steps", "256", "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2",
+        "--update-epochs", "1", "--tensorboard", "false", "--workers", "1",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "option usage" in printed and "keep every option" not in printed
+
+
 def test_an_option_with_exactly_95_percent_is_logged(caplog):
     state = safe_oc._Trials([TINY], (3,), gym.spaces.Box(-1.0, 1.0, (1,)))
     with caplog.at_level("WARNING", logger="safevar"):

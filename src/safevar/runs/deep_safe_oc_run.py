@@ -296,7 +296,8 @@ def print_summary(summary: dict[str, Any]) -> None:
             f"{row['final_score_std']:>9.1f} {row['averaged_across_trial_std']:>9.1f}  {usage}"
         )
     for row in summary["psi"]:
-        if "live_trials" not in row:
+        one_option = len(row["final_option_usage"]) < 2  # nothing to keep alive
+        if "live_trials" not in row or one_option:
             continue
         print(
             f"psi {psi_text(row['psi'])}: {row['live_trials']} of {row['trials']} trials keep every option >= "
