@@ -233,6 +233,14 @@ def test_raw_option_advantages_are_not_divided_by_their_std():
         ({"option_head_scale": -1e-3}, "option_head_scale must be a finite number >= 0"),
         ({"option_multi_update": 1.5}, r"option_multi_update must be in \[0, 1\]"),
         ({"option_multi_update": float("nan")}, r"option_multi_update must be in \[0, 1\]"),
+        ({"termination_target": 1.0}, r"termination_target must be in \[0, 1\)"),
+        ({"termination_target": -0.1}, r"termination_target must be in \[0, 1\)"),
+        ({"termination_target": float("nan")}, r"termination_target must be in \[0, 1\)"),
+        ({"termination_target_gain": 0.0}, "termination_target_gain must be a finite number > 0"),
+        (
+            {"termination_target": 0.1, "termination_learning_rate": 0.0},
+            "termination_target needs learned terminations",
+        ),
     ],
 )
 def test_config_rejects_bad_liveness_values_with_one_line(changes, message):
@@ -507,9 +515,8 @@ def test_termination_margins_by_hand():
     out = termination_margins(margins, beta, target=0.1, gain=0.5)
     expected = [[0.5 * (0 - logit(0.1)), 0.5 * (logit(0.02) - logit(0.1))], [-0.1, 0.0]]
     np.testing.assert_allclose(out, expected, atol=1e-12)
-    assert (
-        out[0, 0] > 0 > out[0, 1]
-    )  # ends too often: a positive margin (beta pushed down); too rarely: negative
+    # ends too often: a positive margin (beta pushed down); too rarely: negative
+    assert out[0, 0] > 0 > out[0, 1]
     assert np.isfinite(termination_margins(margins, np.array([[0.0, 1.0], [0.5, 0.5]]), 0.1, 1.0)).all()
 
 
@@ -574,22 +581,3 @@ def test_a_killed_run_with_a_termination_target_resumes_to_the_same_numbers(tmp_
     assert "termination_margins" in safe_oc.load_checkpoint(dirs[0] / CHECKPOINT_NAME)
     for a, b in zip(whole, train_batch(configs, run_dirs=dirs, resume=True), strict=True):
         assert_same_run(a, b)
-
-
-@pytest.mark.parametrize(
-    ("changes", "message"),
-    [
-        ({"termination_target": 1.0}, r"termination_target must be in \[0, 1\)"),
-        ({"termination_target": -0.1}, r"termination_target must be in \[0, 1\)"),
-        ({"termination_target": float("nan")}, r"termination_target must be in \[0, 1\)"),
-        ({"termination_target_gain": 0.0}, "termination_target_gain must be a finite number > 0"),
-        (
-            {"termination_target": 0.1, "termination_learning_rate": 0.0},
-            "termination_target needs learned terminations",
-        ),
-    ],
-)
-def test_config_rejects_bad_termination_targets_with_one_line(changes, message):
-    with pytest.raises(ValueError, match=message) as info:
-        dataclasses.replace(TINY, **changes)
-    assert "\n" not in str(info.value)

@@ -69,8 +69,9 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
   (:func:`switch_costs`; the raw returns, the score and the return normaliser never see it); with
   ``termination_target`` tau each option's margin is also xi_w, set after each update to
   ``termination_target_gain (logit mean beta_w - logit tau)`` (:func:`termination_margins`, the mean over the states
-  w entered in the rollout), so that every option ends at a mean rate near tau while where it ends stays learned: against the
-  HalfCheetah asymmetry, where the option with the higher Q learns never to end and the other to end at once;
+  w entered in the rollout), so that every option ends at a mean rate near tau while where it ends stays learned:
+  against the HalfCheetah asymmetry, where the option with the higher Q learns never to end and the other to end at
+  once;
 * policy over options (eq. 7): the loss ``-c(s_t) sum_w' mu(w' | s_t) (X(s_t, w') - sum_v mu_old(v | s_t) X(s_t,
   v))`` with ``X = Q - psi_w' sigma`` (the all-options form; the baseline does not change the gradient),
   ``c = beta(s_t, w_{t-1})`` where the running option may terminate and ``c = 1`` at an episode start (where mu is
@@ -685,14 +686,16 @@ def option_targets(
     previous: np.ndarray,
     carried: np.ndarray,
     psi: np.ndarray,
-    deliberation_cost: float,
+    margin: float | np.ndarray,
 ) -> dict[str, np.ndarray]:
     """What the termination (eq. 6) and option-policy (eq. 7) gradients weigh, at states ``s``.
 
     ``q, sigma, beta, mu``: ``[..., W]``; ``previous``: ``[...]`` the option that entered ``s`` (read where
-    ``carried``, i.e. ``s`` is not an episode start); ``psi``: ``psi_w``, broadcasting against ``[..., W]``.
+    ``carried``, i.e. ``s`` is not an episode start); ``psi``: ``psi_w``, and ``margin``: eq. 6's margin ``xi_w``
+    (``deliberation_cost``, plus ``termination_target``'s :func:`termination_margins`), each broadcasting against
+    ``[..., W]``.
 
-    Returns ``termination`` ``[...]``: ``A_Q(s, w) - psi_w A_sigma(s, w) + deliberation_cost`` for ``w =
+    Returns ``termination`` ``[...]``: ``A_Q(s, w) - psi_w A_sigma(s, w) + xi_w`` for ``w =
     previous`` (0 where not carried), with ``A_Q = Q(s, w) - V(s)`` and ``A_sigma = sigma(s, w) - sigma_V(s)``;
     ``option`` ``[..., W]``: ``X(s, w') - sum_v mu(v|s) X(s, v)`` with ``X = Q - psi sigma``; ``option_weight``
     ``[...]``: ``beta(s, previous)`` where carried, 1 at an episode start.
@@ -701,10 +704,11 @@ def option_targets(
     pick = lambda x: np.take_along_axis(x, previous[..., None], -1)[..., 0]  # noqa: E731
     psi = np.broadcast_to(psi, q.shape)
     psi_prev = pick(psi)
+    margin_prev = pick(np.broadcast_to(margin, q.shape))
     termination = (pick(q) - v) - np.where(psi_prev == 0, 0.0, psi_prev * (pick(sigma) - sigma_v))
     x = q - psi * sigma
     return {
-        "termination": np.where(carried, termination + deliberation_cost, 0.0),
+        "termination": np.where(carried, termination + margin_prev, 0.0),
         "option": x - (mu * x).sum(-1, keepdims=True),
         "option_weight": np.where(carried, pick(beta), 1.0),
     }
@@ -805,9 +809,8 @@ class _Trials(batch.Trials):
         config = configs[0]
         budgets = budget.budgets(config)
         names = metric_names(config.options) + (budget.metric_names(len(budgets)) if budgets else ())
-        if (
-            config.termination_target
-        ):  # only then, so that other runs' metrics.csv and checkpoints stay as they were
+        # only with a target, so that other runs' metrics.csv and checkpoints stay as they were
+        if config.termination_target:
             names += tuple(f"termination_margin_option_{w}" for w in range(config.options))
         super().__init__(configs, obs_shape, normalises_obs(config, obs_shape), names)
         self.w = config.options
@@ -1170,15 +1173,12 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
     )  # fmt: skip
     previous = rollout["previous"].transpose(1, 0, 2)
     carried = rollout["carried"].transpose(1, 0, 2)
+    margin = config.deliberation_cost  # with termination_target, plus each option's own xi_w
+    if state.margins is not None:
+        margin = config.deliberation_cost + state.margins[None, :, None, :]
     heads_t = option_targets(
-        q_t[:-1], sigma_t[:-1], beta_t[:-1], mu_t[:-1], previous, carried, state.psi[None, :, None, :],
-        config.deliberation_cost,
+        q_t[:-1], sigma_t[:-1], beta_t[:-1], mu_t[:-1], previous, carried, state.psi[None, :, None, :], margin
     )  # fmt: skip
-    if (
-        state.margins is not None
-    ):  # termination_target: option w_{t-1}'s own margin xi_w, where it entered s_t
-        xi = state.margins[np.arange(k_trials)[None, :, None], previous]
-        heads_t["termination"] = heads_t["termination"] + np.where(carried, xi, 0.0)
 
     def trial_major(x: np.ndarray) -> torch.Tensor:  # [T, K, E, ...] -> [K, T * E, ...] float32
         x = np.ascontiguousarray(np.moveaxis(x, 0, 1), np.float32)
@@ -1222,9 +1222,8 @@ def _learn(part: _Group, rollout: dict[str, Any]) -> dict[str, Any]:
         stats.update(budget.step_all(state.multipliers, per_trial))
         state.psi[:] = state.multipliers.psi
     diagnostics = option_diagnostics(rollout, beta_t[:-1], mu_t[:-1])
-    if (
-        state.margins is not None
-    ):  # the multipliers' step, after the update: the margins of the next iteration
+    # termination_target, after the update: the margins of the next iteration from this rollout's betas
+    if state.margins is not None:
         measured = np.stack([diagnostics[f"beta_option_{w}"] for w in range(state.w)], -1)  # [K, W]
         state.margins = termination_margins(
             state.margins, measured, config.termination_target, config.termination_target_gain
