@@ -101,16 +101,6 @@ def load_columns(directory: Path, names: Sequence[str], optional: Collection[str
     )
 
 
-def load_usage(directory: Path, options: int) -> np.ndarray:
-    """``[iterations, options]``: each option's share of the steps per iteration, from ``metrics.csv``."""
-    return load_columns(directory, [f"usage_option_{w}" for w in range(options)])
-
-
-def load_column(directory: Path, name: str) -> np.ndarray:
-    """``[iterations]``: one column of ``metrics.csv`` (NaN throughout if the file has no such column)."""
-    return load_columns(directory, [name], optional=[name])[:, 0]
-
-
 def final_option_usage(
     usage: np.ndarray,
     duration: np.ndarray,
