@@ -5,12 +5,15 @@
 For each torso (``minatar`` on ``[4, 10, 10]``, ``nature`` on ``[4, 84, 84]``, ``mlp`` on ``[104]``) and each K:
 the median over ``--repeats`` of ``torso(x).square().mean()`` forward and backward on ``x [K, rows, *obs]``, for
 
-* **ours**: :func:`safevar.deep.torsos.make_torso` (im2col with ``Tensor.unfold`` and one ``baddbmm`` per
-  convolution; trial k's numbers do not depend on K);
+* **ours**: :func:`safevar.deep.torsos.make_torso` (im2col, :func:`safevar.deep.torsos.im2col`, and one
+  ``baddbmm`` per convolution; trial k's numbers do not depend on K); each pass gets a fresh copy of the input, so
+  im2col's reuse of the last input's patches never applies;
 * **grouped**: the same network with each convolution as one grouped ``F.conv2d`` over ``[rows, K * C, H, W]``
   (``groups=K``), the obvious alternative, whose numbers for trial k depend on K on this CPU (last bits).
 
-Printed side by side from one run: milliseconds per minibatch, per trial (ms / K), and ours / grouped. Then, for
+Printed side by side from one run: milliseconds per minibatch, per trial (ms / K), and ours / grouped. Then the
+first convolution's patches alone, ``Tensor.unfold`` + reshape against stacked shifted slices (im2col's stride-1
+path), for the MinAtar torso's 3 x 3 / 1 and the Nature CNN's 8 x 8 / 4. Then, for
 the two CNN torsos, how far trial k's output in a batch of 5 is from the same trial alone (a batch of 1), for ours
 and for the grouped convolution: the largest difference relative to the output's largest magnitude (0 means the
 same bits).
@@ -26,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 import safevar.deep  # noqa: F401  (MKL_CBWR before the first matrix product)
-from safevar.deep.torsos import BatchedConv2d, ChannelsLast, ConvFlatten, make_torso
+from safevar.deep.torsos import BatchedConv2d, ChannelsLast, ConvFlatten, im2col, make_torso, unfold_patches
 
 CASES = [("minatar", (4, 10, 10)), ("nature", (4, 84, 84)), ("mlp", (104,))]
 
@@ -69,12 +72,49 @@ def grouped_version(torso: torch.nn.Sequential) -> torch.nn.Sequential:
 def time_one(net: torch.nn.Module, x: torch.Tensor, repeats: int) -> float:
     times = []
     for i in range(repeats + 2):
+        fresh = x.clone()  # a new input each pass: im2col's patches of the last input are not reused
         start = time.perf_counter()
-        net(x).square().mean().backward()
+        net(fresh).square().mean().backward()
         if i >= 2:  # two warm-up passes
             times.append(time.perf_counter() - start)
         net.zero_grad(set_to_none=True)
     return statistics.median(times) * 1000
+
+
+def time_patches(shape: tuple[int, ...], kernel: int, stride: int, trials: int, rows: int, repeats: int):
+    """Median ms of a first convolution's patches: ``Tensor.unfold`` + reshape against shifted strided slices
+    stacked (what :func:`im2col` does at stride 1), the same numbers."""
+    x = torch.rand(trials, rows, *shape).permute(0, 1, 3, 4, 2)  # channels last, as ChannelsLast gives it
+    size = im2col(x.clone(), kernel, kernel, stride).shape
+
+    def unfold(y: torch.Tensor) -> torch.Tensor:
+        return unfold_patches(y, kernel, kernel, stride, size)
+
+    out_h, out_w = (shape[1] - kernel) // stride + 1, (shape[2] - kernel) // stride + 1
+    h_end, w_end = stride * (out_h - 1) + 1, stride * (out_w - 1) + 1
+
+    def slices(y: torch.Tensor) -> torch.Tensor:  # im2col's stride-1 path, at any stride
+        spans = [
+            y[:, :, i : i + h_end : stride, j : j + w_end : stride]
+            for i in range(kernel)
+            for j in range(kernel)
+        ]
+        return torch.stack(spans, -1).reshape(size)
+
+    assert torch.equal(unfold(x), slices(x)) and torch.equal(
+        unfold(x), im2col(x.clone(), kernel, kernel, stride)
+    )
+    out = []
+    for make in (unfold, slices):
+        times = []
+        for i in range(repeats + 2):
+            fresh = x.clone()
+            start = time.perf_counter()
+            make(fresh)
+            if i >= 2:
+                times.append(time.perf_counter() - start)
+        out.append(statistics.median(times) * 1000)
+    return out
 
 
 def batch_dependence(kind: str, shape: tuple[int, ...], rows: int, grouped: bool) -> float:
@@ -117,6 +157,13 @@ def main() -> None:
             grouped = time_one(grouped_version(torso), x, args.repeats)
             print(
                 f"{kind:8} {trials:>2} {ours:9.2f} {ours / trials:9.2f} {grouped:11.2f} {ours / grouped:13.2f}"
+            )
+    print("a first convolution's patches (the same numbers): unfold + reshape against stacked slices, ms")
+    for kind, shape, kernel, stride in (("minatar", (4, 10, 10), 3, 1), ("nature", (4, 84, 84), 8, 4)):
+        for trials in (1, 5):
+            unfold, slices = time_patches(shape, kernel, stride, trials, args.rows, args.repeats)
+            print(
+                f"{kind:8} {trials:>2} unfold {unfold:8.2f}  slices {slices:8.2f}  unfold/slices {unfold / slices:5.2f}"
             )
     print("trial k in a batch of 5 against the batch of 1 (relative difference; 0: the same bits)")
     for kind, shape in CASES[:2]:

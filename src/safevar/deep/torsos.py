@@ -22,7 +22,7 @@ is the obvious way, but its numbers for trial k depend on K on this CPU (the con
 algorithm and blocking by the whole shape): ``benchmarks/bench_torsos.py`` measured trial k's output in a batch of 5
 against the batch of one at 3e-7 (MinAtar torso) and 9e-7 (Nature CNN) of the output's largest magnitude, i.e. the
 last bits, in the forward pass alone. So a convolution here is an explicit im2col: the input is kept channels-last,
-its patches are gathered with ``Tensor.unfold`` (a copy, no arithmetic) and multiplied by the weights with one
+its patches are copied out (:func:`im2col`, no arithmetic) and multiplied by the weights with one
 ``torch.baddbmm`` over the trial axis, the same kernel as ``BatchedLinear``, which with ``MKL_CBWR`` set (importing
 :mod:`safevar.deep` does it) and one torch thread gives trial k the same bits whatever K is. The tests check
 forward outputs and gradients bit for bit against the batch of one. As for :func:`~safevar.deep.networks.mlp`,
@@ -34,6 +34,7 @@ against the grouped convolution is measured in ``benchmarks/bench_torsos.py``.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
 
 import torch
@@ -58,10 +59,8 @@ class BatchedConv2d(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         trials, n_out, n_in, kh, kw = self.weight.shape
         _, rows, height, width, _ = x.shape
-        # patches [K, rows, H', W', C, kh, kw], flattened in nn.Conv2d's weight order (C, kh, kw)
-        patches = x.unfold(2, kh, self.stride).unfold(3, kw, self.stride)
-        out_h, out_w = patches.shape[2], patches.shape[3]
-        patches = patches.reshape(trials, rows * out_h * out_w, n_in * kh * kw)
+        out_h, out_w = (height - kh) // self.stride + 1, (width - kw) // self.stride + 1
+        patches = im2col(x, kh, kw, self.stride)
         weight = self.weight.reshape(trials, n_out, n_in * kh * kw).transpose(1, 2)
         y = torch.baddbmm(self.bias.unsqueeze(1), patches, weight)
         return y.view(trials, rows, out_h, out_w, n_out)
@@ -69,6 +68,48 @@ class BatchedConv2d(nn.Module):
     def extra_repr(self) -> str:
         trials, n_out, n_in, kh, _ = self.weight.shape
         return f"trials={trials}, in={n_in}, out={n_out}, kernel={kh}, stride={self.stride}"
+
+
+# per thread: the key, the input and the patches of the last input without a gradient (:func:`im2col`)
+_last_patches = threading.local()
+
+
+def im2col(x: torch.Tensor, kh: int, kw: int, stride: int) -> torch.Tensor:
+    """The patches of channels-last ``x [K, rows, H, W, C]``: ``[K, rows * H' * W', C * kh * kw]``, each row one
+    output position's window flattened in ``nn.Conv2d``'s weight order (C, kh, kw); a contiguous copy, no arithmetic.
+
+    An input that needs a gradient goes through ``Tensor.unfold`` (whose backward sums the overlapping windows).
+    An input that does not (the observations: a torso's first convolution) has its patches kept for the next call
+    in the same thread: a deep agent's separate actor, critic and variance-critic torsos read the same observations
+    one after the other, and so cut them into patches once. The key is the input's memory, shape, strides and
+    version counter, with the input held so that its memory cannot be reused; an in-place change bumps the version,
+    so a stale hit cannot happen. With stride 1 (the MinAtar torso) those patches are copied as ``kh * kw`` shifted
+    slices stacked on a last axis (each slice's rows are contiguous runs of W' * C floats), the same numbers several
+    times faster than unfold's strided copy; with a larger stride (the Nature CNN's 8 x 8 / 4) the slices are runs
+    of C floats and unfold is faster (``benchmarks/bench_torsos.py`` times both)."""
+    trials, rows, height, width, channels = x.shape
+    out_h, out_w = (height - kh) // stride + 1, (width - kw) // stride + 1
+    size = (trials, rows * out_h * out_w, channels * kh * kw)
+    if x.requires_grad:
+        return unfold_patches(x, kh, kw, stride, size)
+    key = (x.data_ptr(), tuple(x.shape), x.stride(), x.dtype, x._version, kh, kw, stride)
+    last = getattr(_last_patches, "entry", None)
+    if last is not None and last[0] == key:
+        return last[2]
+    if stride == 1:
+        spans = [x[:, :, i : i + out_h, j : j + out_w] for i in range(kh) for j in range(kw)]
+        patches = torch.stack(spans, -1).reshape(size)  # [K, rows, H', W', C, kh * kw] flattened
+    else:
+        patches = unfold_patches(x, kh, kw, stride, size)
+    _last_patches.entry = (key, x, patches)
+    return patches
+
+
+def unfold_patches(
+    x: torch.Tensor, kh: int, kw: int, stride: int, size: tuple[int, int, int]
+) -> torch.Tensor:
+    """:func:`im2col` by ``Tensor.unfold``: windows ``[K, rows, H', W', C, kh, kw]`` copied into ``size``."""
+    return x.unfold(2, kh, stride).unfold(3, kw, stride).reshape(size)
 
 
 def orthogonal_init_conv(layer: BatchedConv2d, gain: float, generators: Sequence[torch.Generator]) -> None:
