@@ -166,26 +166,33 @@ def test_bad_arguments_are_value_errors():
 @pytest.mark.parametrize(
     "shape, kernel, stride", [((4, 10, 10), 3, 1), ((3, 12, 9), 4, 2), ((2, 20, 20), 8, 4)]
 )
-def test_im2col_is_unfolds_windows_and_reuses_them_only_for_an_unchanged_input(shape, kernel, stride):
-    x = torch.rand(2, 5, *shape, generator=torch.Generator().manual_seed(3)).permute(0, 1, 3, 4, 2)
+def test_im2col_is_unfolds_windows_and_reuses_them_only_for_an_unchanged_live_input(shape, kernel, stride):
+    import gc
+
+    from safevar.deep import torsos
+
+    obs = torch.rand(2, 5, *shape, generator=torch.Generator().manual_seed(3))
+    x = obs.permute(0, 1, 3, 4, 2)  # channels last, as ChannelsLast gives it: a view of obs
     out_h, out_w = (shape[1] - kernel) // stride + 1, (shape[2] - kernel) // stride + 1
     # nn.Conv2d's window order (C, kh, kw), independently of im2col: F.unfold on channels-first input
-    windows = F.unfold(
-        x.permute(0, 1, 4, 2, 3).reshape(10, *shape), kernel, stride=stride
-    )  # [10, C*kh*kw, L]
+    windows = F.unfold(obs.reshape(10, *shape), kernel, stride=stride)  # [10, C * kh * kw, L]
     expected = windows.transpose(1, 2).reshape(2, 5 * out_h * out_w, shape[0] * kernel * kernel)
     patches = im2col(x, kernel, kernel, stride)
     assert torch.equal(patches, expected) and patches.is_contiguous()
-    assert im2col(x, kernel, kernel, stride) is patches  # the same input again: the kept patches
+    # another view of the same observations (the next torso's ChannelsLast): the kept patches
+    assert im2col(obs.permute(0, 1, 3, 4, 2), kernel, kernel, stride) is patches
     assert im2col(x.clone(), kernel, kernel, stride) is not patches  # other memory: cut afresh
     assert torch.equal(im2col(x, kernel, kernel, stride), expected)  # (x's patches kept again)
-    x.mul_(2.0)  # an in-place change (through a view) bumps the version: never the stale patches
+    obs.mul_(2.0)  # an in-place change bumps the version the views share: never the stale patches
     again = im2col(x, kernel, kernel, stride)
     assert torch.equal(again, 2.0 * expected)
-    leaf = (
-        x.detach().requires_grad_()
-    )  # an input with a gradient: never kept, and its gradient sums the windows
+    del obs, x, patches, again  # the input gone, its patches are not kept
+    gc.collect()
+    assert torsos._last_patches.slot[0] is None
+    # an input with a gradient: never kept, and its gradient sums the windows
+    leaf = torch.rand(2, 5, *shape).permute(0, 1, 3, 4, 2).detach().requires_grad_()
     im2col(leaf, kernel, kernel, stride).sum().backward()
     ones = torch.ones(10, shape[0] * kernel * kernel, out_h * out_w)
     counts = F.fold(ones, shape[1:], kernel, stride=stride).reshape(2, 5, *shape).permute(0, 1, 3, 4, 2)
     assert torch.equal(leaf.grad, counts)
+    assert torsos._last_patches.slot[0] is None

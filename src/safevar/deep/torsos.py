@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import threading
+import weakref
 from collections.abc import Sequence
 
 import torch
@@ -70,7 +71,8 @@ class BatchedConv2d(nn.Module):
         return f"trials={trials}, in={n_in}, out={n_out}, kernel={kh}, stride={self.stride}"
 
 
-# per thread: the key, the input and the patches of the last input without a gradient (:func:`im2col`)
+# per thread, a one-element list: (weak reference to the input's base tensor, key, patches) of the last input
+# without a gradient (:func:`im2col`), or None
 _last_patches = threading.local()
 
 
@@ -80,28 +82,38 @@ def im2col(x: torch.Tensor, kh: int, kw: int, stride: int) -> torch.Tensor:
 
     An input that needs a gradient goes through ``Tensor.unfold`` (whose backward sums the overlapping windows).
     An input that does not (the observations: a torso's first convolution) has its patches kept for the next call
-    in the same thread: a deep agent's separate actor, critic and variance-critic torsos read the same observations
-    one after the other, and so cut them into patches once. The key is the input's memory, shape, strides and
-    version counter, with the input held so that its memory cannot be reused; an in-place change bumps the version,
-    so a stale hit cannot happen. With stride 1 (the MinAtar torso) those patches are copied as ``kh * kw`` shifted
-    slices stacked on a last axis (each slice's rows are contiguous runs of W' * C floats), the same numbers several
-    times faster than unfold's strided copy; with a larger stride (the Nature CNN's 8 x 8 / 4) the slices are runs
-    of C floats and unfold is faster (``benchmarks/bench_torsos.py`` times both)."""
+    in the same thread while the input lives: a deep agent's separate actor, critic and variance-critic torsos read
+    the same observations one after the other, and so cut them into patches once. The key is the tensor the input
+    views (its ``_base``, held by a weak reference whose death drops the patches) with the view's offset, shape and
+    strides and the version counter the views share (an in-place change bumps it, so a stale hit cannot happen).
+    With stride 1 (the MinAtar torso) the patches are copied as ``kh * kw`` shifted slices stacked on a last axis
+    (each slice's rows are contiguous runs of W' * C floats), the same numbers several times faster than unfold's
+    strided copy; with a larger stride (the Nature CNN's 8 x 8 / 4) the slices are runs of C floats and unfold is
+    faster (``benchmarks/bench_torsos.py`` times both)."""
     trials, rows, height, width, channels = x.shape
     out_h, out_w = (height - kh) // stride + 1, (width - kw) // stride + 1
     size = (trials, rows * out_h * out_w, channels * kh * kw)
     if x.requires_grad:
         return unfold_patches(x, kh, kw, stride, size)
-    key = (x.data_ptr(), tuple(x.shape), x.stride(), x.dtype, x._version, kh, kw, stride)
-    last = getattr(_last_patches, "entry", None)
-    if last is not None and last[0] == key:
-        return last[2]
+    base = x if x._base is None else x._base
+    key = (x.storage_offset(), tuple(x.shape), x.stride(), x.dtype, x._version, kh, kw, stride)
+    slot = getattr(_last_patches, "slot", None)
+    if slot is None:
+        slot = _last_patches.slot = [None]
+    entry = slot[0]
+    if entry is not None and entry[0]() is base and entry[1] == key:
+        return entry[2]
     if stride == 1:
         spans = [x[:, :, i : i + out_h, j : j + out_w] for i in range(kh) for j in range(kw)]
         patches = torch.stack(spans, -1).reshape(size)  # [K, rows, H', W', C, kh * kw] flattened
     else:
         patches = unfold_patches(x, kh, kw, stride, size)
-    _last_patches.entry = (key, x, patches)
+
+    def forget(ref: weakref.ref, slot: list = slot) -> None:  # the input is gone: so are its patches
+        if slot[0] is not None and slot[0][0] is ref:
+            slot[0] = None
+
+    slot[0] = (weakref.ref(base, forget), key, patches)
     return patches
 
 
