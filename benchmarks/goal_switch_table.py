@@ -33,7 +33,7 @@ import numpy as np
 from scipy.stats import mannwhitneyu
 
 from safevar.analysis.stats import bootstrap
-from safevar.io import write_json
+from safevar.io import atomic_open, save_figure, write_json
 from safevar.runs.psi_runs import read_table
 
 SWITCH = 100_000  # summed steps: 12,500 per env, 8 envs
@@ -55,9 +55,13 @@ def trials_of(runs: str) -> list[Path]:
     return folders
 
 
-def trial_figures(folder: Path) -> dict[str, float]:
+def episodes_of(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A trial's episodes from ``episodes.csv``: the summed step each ended at, and its length."""
     header, episodes = read_table(folder / "episodes.csv")
-    step, length = episodes[:, header.index("global_step")], episodes[:, header.index("length")]
+    return episodes[:, header.index("global_step")], episodes[:, header.index("length")]
+
+
+def trial_figures(folder: Path, step: np.ndarray, length: np.ndarray) -> dict[str, float]:
     end = float(step.max())
     windows = {**WINDOWS, "final": (end - FINAL, end + 1)}
     out = {name: float(length[(step >= a) & (step < b)].mean()) for name, (a, b) in windows.items()}
@@ -91,9 +95,8 @@ def exact_figures(folders: list[Path]) -> list[dict[str, float]]:
     ]
 
 
-def curve(folder: Path, end: int) -> np.ndarray:
-    header, episodes = read_table(folder / "episodes.csv")
-    step, length = episodes[:, header.index("global_step")], episodes[:, header.index("length")]
+def curve(step: np.ndarray, length: np.ndarray, end: int) -> np.ndarray:
+    """The mean episode length in each :data:`BIN` of summed steps up to ``end`` (NaN where none ended)."""
     bins = np.arange(0, end + BIN, BIN)
     which = np.digitize(step, bins) - 1
     return np.array(
@@ -115,11 +118,15 @@ def main() -> None:
     args.names = args.names or [f"run {i}" for i in range(len(args.runs))]
     if len(args.names) != len(args.runs):
         parser.error(f"{len(args.runs)} configurations need {len(args.runs)} --names, got {len(args.names)}")
-    per_run = {}
+    per_run, episodes = {}, {}
     for name, run in zip(args.names, args.runs, strict=True):
         folders = trials_of(run)
-        exact = exact_figures(folders)
-        per_run[name] = [{**trial_figures(f), **e} for f, e in zip(folders, exact, strict=True)]
+        try:
+            episodes[name] = [episodes_of(f) for f in folders]
+            rows = [trial_figures(f, *e) for f, e in zip(folders, episodes[name], strict=True)]
+        except (OSError, ValueError) as exc:  # a missing or truncated CSV: one line, nothing written
+            raise SystemExit(f"error: {name}: {' '.join(str(exc).split())}") from None
+        per_run[name] = [{**row, **e} for row, e in zip(rows, exact_figures(folders), strict=True)]
     keys = ["before", "after", "final", "episodes_after_switch", "entropy_before"]
     if all("exact_mean" in row for rows in per_run.values() for row in rows):
         keys += ["exact_mean", "exact_std", "ends_over_passes"]
@@ -156,7 +163,8 @@ def main() -> None:
     if args.out is None:
         return
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table.md").write_text(text + "\n", encoding="utf-8")
+    with atomic_open(args.out / "table.md", "w", encoding="utf-8") as handle:
+        handle.write(text + "\n")
     write_json(args.out / "goal_switch.json", {"runs": summary, f"mann_whitney_p_{a}_better_than": tests,
                                                       "switch": SWITCH, "windows": WINDOWS, "final": FINAL})  # fmt: skip
     import matplotlib
@@ -165,13 +173,12 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 4.8))
-    for i, (name, run) in enumerate(zip(args.names, args.runs, strict=True)):
-        folders = trials_of(run)
-        end = int(max(read_table(f / "episodes.csv")[1][:, 0].max() for f in folders))
-        curves = np.array([curve(f, end) for f in folders])
+    for i, (name, trials) in enumerate(episodes.items()):
+        end = int(max(step.max() for step, _ in trials))
+        curves = np.array([curve(step, length, end) for step, length in trials])
         x = (np.arange(curves.shape[1]) + 0.5) * BIN
         colour = f"C{i}"
-        ax.plot(x, np.nanmean(curves, 0), color=colour, label=f"{name} (mean of {len(folders)} trials)")
+        ax.plot(x, np.nanmean(curves, 0), color=colour, label=f"{name} (mean of {len(trials)} trials)")
         ax.fill_between(x, np.nanmin(curves, 0), np.nanmax(curves, 0), color=colour, alpha=0.2)
     ax.axvline(SWITCH, color="k", ls="--", lw=1, label="goal moves")
     ax.set(xlabel="env steps (summed over 8 envs)", ylabel=f"mean episode length ({BIN // 1000}k-step bins)",
@@ -179,7 +186,7 @@ def main() -> None:
     ax.set_title(args.title, fontsize=10)
     ax.legend(title="band: range over trials", fontsize=8, loc="center right")
     fig.tight_layout()
-    fig.savefig(args.out / "goal_switch.png", dpi=120)
+    save_figure(fig, args.out / "goal_switch.png")
 
 
 if __name__ == "__main__":
