@@ -21,7 +21,7 @@ from safevar.config import (
     psi_text,
 )
 from safevar.io import atomic_open, read_json, write_csv, write_json, write_npz
-from safevar.runs.psi_runs import psi_folder
+from safevar.runs.psi_runs import psi_folder, read_table
 from safevar.tabular.sampling import normal, trial_seeds, uniform
 
 # -- atomic writes -------------------------------------------------------------------------------------------
@@ -296,3 +296,22 @@ def test_a_percent_sign_in_a_help_text_is_shown_not_formatted():
     parser = argparse.ArgumentParser()
     add_config_arguments(parser, Percent)
     assert "the worst 10% of the returns (default: 0.1)" in " ".join(parser.format_help().split())
+
+
+def test_read_table_names_the_file_of_an_empty_truncated_or_non_numeric_csv(tmp_path):
+    path = write_csv(
+        tmp_path / "episodes.csv", ["global_step", "return", "length"], [[96, 0.0, 6], [128, 1.0, 9]]
+    )
+    header, table = read_table(path)
+    assert header == ["global_step", "return", "length"] and table.tolist() == [[96, 0, 6], [128, 1, 9]]
+    text = path.read_text()
+    cases = {
+        "": "is empty",
+        text[: text.rindex(",")]: "line 3: 2 values for 3 columns",
+        text.replace("128", "x"): "not a table of numbers",
+    }
+    for content, message in cases.items():
+        path.write_text(content)
+        with pytest.raises(ValueError, match=message) as info:
+            read_table(path)
+        assert str(path) in str(info.value) and "\n" not in str(info.value)

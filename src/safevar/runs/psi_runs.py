@@ -89,8 +89,17 @@ def read_table(path: Path) -> tuple[list[str], np.ndarray]:
     """The header and the rows (float64) of a CSV file of numbers (``metrics.csv``, ``episodes.csv``)."""
     with open(path, newline="", encoding="utf-8") as handle:
         rows = list(csv.reader(handle))
+    if not rows:
+        raise ValueError(f"{path} is empty (no header)")
     header, body = rows[0], rows[1:]
-    return header, np.array([[float(v) for v in row] for row in body], np.float64).reshape(-1, len(header))
+    for line, row in enumerate(body, start=2):
+        if len(row) != len(header):  # a truncated last line, most often
+            raise ValueError(f"{path}, line {line}: {len(row)} values for {len(header)} columns (truncated?)")
+    try:
+        table = np.array([[float(v) for v in row] for row in body], np.float64)
+    except ValueError as exc:
+        raise ValueError(f"{path}: not a table of numbers ({exc})") from None
+    return header, table.reshape(-1, len(header))
 
 
 def load_trial(directory: Path) -> dict[str, np.ndarray]:
