@@ -185,3 +185,31 @@ def test_equal_scores_get_equal_intervals_whatever_stands_beside_them():
     assert out["a"] == out["b"]
     alone = stats.interval_estimates({"b": same.copy()}, reps=200)
     assert alone["b"] == out["b"]
+
+
+def test_chance_mean_reaches_is_the_binomial_tail_for_two_point_scores():
+    # Scores 0 or 1, a share p of ones: the mean of n draws reaches b iff the count of ones is >= ceil(n b),
+    # a binomial tail, exactly.
+    scores = np.array([0.0] * 7 + [1.0] * 3)  # p = 0.3
+    n, bar, reps = 10, 0.3, 200_000
+    exact = sum(math.comb(n, k) * 0.3**k * 0.7 ** (n - k) for k in range(3, n + 1))  # 0.6172
+    got = stats.chance_mean_reaches(scores, bar, n, reps=reps, seed=1)
+    assert abs(got - exact) < 4 * math.sqrt(exact * (1 - exact) / reps)
+    # a bar between two counts: ceil(10 * 0.35) = 4 ones
+    exact4 = sum(math.comb(n, k) * 0.3**k * 0.7 ** (n - k) for k in range(4, n + 1))  # 0.3504
+    got4 = stats.chance_mean_reaches(scores, 0.35, n, reps=reps, seed=1)
+    assert abs(got4 - exact4) < 4 * math.sqrt(exact4 * (1 - exact4) / reps)
+
+
+def test_chance_mean_reaches_edges_and_seed():
+    scores = [1600.0, 1700.0, 4000.0]
+    assert stats.chance_mean_reaches(scores, 1600.0, 5) == 1.0  # every mean is >= the minimum
+    assert stats.chance_mean_reaches(scores, 4000.01, 5) == 0.0
+    assert stats.chance_mean_reaches(scores, 2200.0, 10, seed=3) == stats.chance_mean_reaches(
+        scores, 2200.0, 10, seed=3
+    )
+    for bad in ([], [[1.0, 2.0]], [1.0, float("nan")]):
+        with pytest.raises(ValueError):
+            stats.chance_mean_reaches(bad, 0.0, 3)
+    with pytest.raises(ValueError):
+        stats.chance_mean_reaches(scores, 0.0, 0)

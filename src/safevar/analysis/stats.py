@@ -814,3 +814,25 @@ def detectable_ratios(
         bootstrap_normal=normal["bootstrap"],
         f_test_normal=normal["f_test"],
     )  # fmt: skip
+
+
+def chance_mean_reaches(
+    scores: ArrayLike, bar: float, n: int, *, reps: int = 100_000, seed: int = 0
+) -> float:
+    """The chance that the mean of ``n`` new trials reaches ``bar`` (``>= bar``), were trials drawn from the
+    empirical distribution of ``scores`` (``n`` draws with replacement, ``reps`` times, seeded).
+
+    What a pass/fail bar on a mean of ``n`` trials can tell: when final scores are bimodal (HalfCheetah's slow
+    and fast gaits), whether a 10-trial mean clears a bar depends mostly on how many trials land in the fast
+    mode, so a method's own earlier trials can pass or fail it by chance. The resampling treats ``scores`` as the
+    whole distribution: with few trials, a mode it never saw has chance 0."""
+    x = np.asarray(scores, dtype=float)
+    if x.ndim != 1 or x.size < 1:
+        raise ValueError(f"scores must be a non-empty 1-D array, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("scores must be finite")
+    if n < 1 or reps < 1:
+        raise ValueError(f"n and reps must be >= 1, got n={n}, reps={reps}")
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(reps, n))].mean(axis=1)
+    return float(np.mean(means >= bar))
