@@ -31,7 +31,10 @@ def rows(path: Path, bar: float, n: int, fast: float) -> list[str]:
     run = "/".join(path.parts[-3:-1])
     out = []
     for psi, scores in found:
-        chance = chance_mean_reaches(scores, bar, n)
+        try:
+            chance = chance_mean_reaches(scores, bar, n)
+        except ValueError as error:
+            raise SystemExit(f"{path}: psi {psi}: {error}") from None
         out.append(
             f"| {run} | {psi:g} | {scores.size} | {scores.mean():,.0f} | {np.median(scores):,.0f} "
             f"| {int((scores > fast).sum())} | {chance:.2f} |"
@@ -50,12 +53,14 @@ def main() -> int:
     args = parser.parse_args()
     if args.n < 1:
         raise SystemExit(f"--n must be >= 1, got {args.n}")
+    if not np.isfinite(args.bar):
+        raise SystemExit(f"--bar must be a finite number, got {args.bar}")
+    table = [line for path in args.summaries for line in rows(path, args.bar, args.n, args.fast)]
     print(
         f"| run | psi | trials | mean | median | trials > {args.fast:,.0f} | P(mean of {args.n} >= {args.bar:,.0f}) |"
     )
     print("|---|---|---|---|---|---|---|")
-    for path in args.summaries:
-        print("\n".join(rows(path, args.bar, args.n, args.fast)))
+    print("\n".join(table))
     return 0
 
 
