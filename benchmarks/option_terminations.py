@@ -1,11 +1,13 @@
 """Where the options end on Four Rooms, per trial: the share of their expected terminations and of their expected
 arrivals in the cells within one step of a hallway (exact, from the trial's final options as tables:
-:func:`safevar.runs.deep_oc_four_rooms.hallway_figures`, the deep runs' own).
+:func:`safevar.runs.deep_oc_four_rooms.hallway_figures`, the deep runs' own), and the termination map itself: each
+option's mean beta there against its mean beta elsewhere.
 
 Options that end near hallways (the Option-Critic picture) end there more than they pass there: "ends" above
-"passes". Reads a tabular Safe OC run folder (``safevar train safe-oc``: the tables in ``returns.npz``) or a deep
-Safe OC run on Four Rooms (``safevar train deep-safe-oc --env safevar/FourRoomsOneHot-v0``: the figures in
-``summary.json``), and prints one markdown row per trial and a line per psi.
+"passes", and a beta ratio above 1. Reads a tabular Safe OC run folder (``safevar train safe-oc``: the tables in
+``returns.npz``, on the run's own map, slip and rewards) or a deep Safe OC run on Four Rooms (``safevar train
+deep-safe-oc --env safevar/FourRoomsOneHot-v0``: the figures in ``summary.json``; the beta ratio in runs written
+since 2026-12-25), and prints one markdown row per trial and lines per psi.
 
     PYTHONPATH=src .venv/bin/python benchmarks/option_terminations.py RUN [RUN ...]
 """
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,9 +28,19 @@ from safevar.runs.deep_oc_four_rooms import hallway_figures
 from safevar.runs.rundir import model_for, read_tabular_run
 
 
-def tabular_rows(run: Path) -> list[tuple[str, int, float, float]]:
-    """``(psi, trial, ends, passes)`` of a tabular Safe OC run, on the run's own map, slip and rewards (its
-    ``config.json``), one row per trial of each psi."""
+class Row(NamedTuple):
+    psi: str
+    trial: int
+    ends: float  # share of the expected terminations near hallways, pooled over the options
+    passes: float  # share of the expected arrivals there
+    beta_ratio: (
+        list[float] | None
+    )  # per option: mean beta near hallways / mean beta elsewhere (None: not recorded)
+
+
+def tabular_rows(run: Path) -> list[Row]:
+    """The rows of a tabular Safe OC run, on the run's own map, slip and rewards (its ``config.json``), one per trial
+    of each psi."""
     found = read_tabular_run(run, "safe-oc")
     if found is None:
         raise ValueError(f"{run}: not a tabular Safe OC run (config.json of safe-oc and returns.npz)")
@@ -42,17 +55,30 @@ def tabular_rows(run: Path) -> list[tuple[str, int, float, float]]:
             tables = {name: arrays[name][i, k] for name in ("intra_policy", "termination", "option_policy")}
             shares = hallway_figures(model, layout, tables)
             rows.append(
-                (
+                Row(
                     psi_text(config["psi"]),
                     k,
                     shares["hallway_termination_share_pooled"],
                     shares["hallway_arrival_share_pooled"],
+                    shares["hallway_beta_ratio"].tolist(),
                 )
             )
     return rows
 
 
-def deep_rows(run: Path) -> list[tuple[str, int, float, float]]:
+def tabular_durations(run: Path) -> dict[str, float]:
+    """Per psi of a tabular run: steps between changes of the active option over each trial's last 100 episodes."""
+    _, configs, _, arrays = read_tabular_run(run, "safe-oc")
+    durations = {}
+    for i, config in enumerate(configs):
+        lengths = arrays["episode_lengths"][i, :, -100:]
+        durations[psi_text(config["psi"])] = lengths.sum() / (
+            arrays["option_switches"][i, :, -100:].sum() + lengths.size
+        )
+    return durations
+
+
+def deep_rows(run: Path) -> list[Row]:
     """The same rows from a deep Safe OC run's summary.json."""
     rows = []
     for point in json.loads((run / "summary.json").read_text())["psi"]:
@@ -60,8 +86,34 @@ def deep_rows(run: Path) -> list[tuple[str, int, float, float]]:
             continue
         ends = point["hallway_termination_share_pooled_per_trial"]
         passes = point["hallway_arrival_share_pooled_per_trial"]
-        rows += [(psi_text(point["psi"]), k, e, p) for k, (e, p) in enumerate(zip(ends, passes, strict=True))]
+        betas = point.get("hallway_beta_ratio_per_trial", [None] * len(ends))
+        for k, (e, p, b) in enumerate(zip(ends, passes, betas, strict=True)):
+            rows.append(Row(psi_text(point["psi"]), k, e, p, b))
     return rows
+
+
+def psi_lines(name: str, rows: list[Row], durations: dict[str, float]) -> list[str]:
+    """One line per psi: the mean of ends / passes over the trials, and (where recorded) the beta ratio over the
+    trials' options and the steps between option changes."""
+    lines = []
+    for psi in dict.fromkeys(r.psi for r in rows):
+        point = [r for r in rows if r.psi == psi]
+        ratios = [r.ends / r.passes for r in point]
+        line = (
+            f"{name}, psi {psi}: ends / passes {np.mean(ratios):.2f} (mean of {len(ratios)} trials; "
+            f"{sum(ratio > 1 for ratio in ratios)} above 1)"
+        )
+        if all(r.beta_ratio is not None for r in point):
+            betas = np.array([r.beta_ratio for r in point])  # trials, options
+            line += (
+                f"; beta near hallways / elsewhere {betas.mean():.2f} (mean of {betas.size} trial-options, "
+                f"{int((betas > 1).sum())} above 1; {int((betas.mean(axis=1) > 1).sum())} of {len(point)} trials "
+                "above 1 on their options' mean)"
+            )
+        if psi in durations:
+            line += f"; {durations[psi]:.1f} steps between changes of the active option (last 100 episodes)"
+        lines.append(line)
+    return lines
 
 
 def main() -> None:
@@ -74,21 +126,18 @@ def main() -> None:
     for run in args.runs:
         if not (run / "returns.npz").is_file() and not (run / "summary.json").is_file():
             parser.error(f"{run}: neither a tabular Safe OC run (returns.npz) nor a deep run (summary.json)")
+        tabular = (run / "returns.npz").exists()
         try:
-            rows = tabular_rows(run) if (run / "returns.npz").exists() else deep_rows(run)
+            rows = tabular_rows(run) if tabular else deep_rows(run)
         except ValueError as error:
             parser.error(str(error))
         if not rows:
             parser.error(f"{run}: no hallway figures (not a Four Rooms run, or written before them)")
-        for psi, k, ends, passes in rows:
-            print(f"| {run.name} | {psi} | {k} | {ends:.3f} | {passes:.3f} | {ends / passes:.2f} |")
-        for psi in dict.fromkeys(r[0] for r in rows):
-            ratios = [r[2] / r[3] for r in rows if r[0] == psi]
-            above = sum(ratio > 1 for ratio in ratios)
-            summaries.append(
-                f"{run.name}, psi {psi}: ends / passes {np.mean(ratios):.2f} (mean of {len(ratios)} trials; "
-                f"{above} above 1)"
+        for r in rows:
+            print(
+                f"| {run.name} | {r.psi} | {r.trial} | {r.ends:.3f} | {r.passes:.3f} | {r.ends / r.passes:.2f} |"
             )
+        summaries += psi_lines(run.name, rows, tabular_durations(run) if tabular else {})
     print("\n".join(["", *summaries]))
 
 

@@ -184,6 +184,11 @@ def test_cli_on_four_rooms_writes_the_maps_and_the_exact_figures(tmp_path, capsy
             assert row["hallway_arrival_share_pooled_per_trial"][k] == pytest.approx(
                 arrivals[near].sum() / arrivals.sum(), rel=1e-12
             )
+            beta = tables["termination"]  # the termination map: mean beta near the hallways over elsewhere
+            far = np.setdiff1d(np.arange(beta.shape[0]), near)
+            np.testing.assert_allclose(
+                row["hallway_beta_ratio_per_trial"][k], beta[near].mean(0) / beta[far].mean(0), rtol=1e-12
+            )
         assert row["exact_start_return_std"] == pytest.approx(
             np.mean(row["exact_start_return_std_per_trial"])
         )

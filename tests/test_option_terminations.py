@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from safevar import cli
-from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, FourRoomsEnv
+from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, FourRoomsEnv, hallway_states
 from safevar.runs.deep_oc_four_rooms import hallway_figures
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
@@ -37,7 +37,7 @@ def test_one_row_per_trial_on_the_runs_own_environment(tmp_path):
         "neighbour",
     )
     rows = option_terminations.tabular_rows(run)
-    assert [(psi, k) for psi, k, *_ in rows] == [(p, k) for p in ("0", "0,0.01") for k in range(3)]
+    assert [(r.psi, r.trial) for r in rows] == [(p, k) for p in ("0", "0,0.01") for k in range(3)]
     arrays = np.load(run / "returns.npz")
     own = FourRoomsEnv(slip=0.3, slip_mode="neighbour").model
     default = FourRoomsEnv().model
@@ -46,11 +46,26 @@ def test_one_row_per_trial_on_the_runs_own_environment(tmp_path):
             tables = {n: arrays[n][i, k] for n in ("intra_policy", "termination", "option_policy")}
             shares = hallway_figures(own, FOUR_ROOMS_FROZEN, tables)
             expected = (shares["hallway_termination_share_pooled"], shares["hallway_arrival_share_pooled"])
-            assert rows[3 * i + k][2:] == pytest.approx(expected, rel=1e-12)
+            assert (rows[3 * i + k].ends, rows[3 * i + k].passes) == pytest.approx(expected, rel=1e-12)
     # the default model (slip 0.2, action mode) gives other numbers: the run's own environment is the one read
     tables = {n: arrays[n][0, 0] for n in ("intra_policy", "termination", "option_policy")}
     shares = hallway_figures(default, FOUR_ROOMS_FROZEN, tables)
-    assert shares["hallway_arrival_share_pooled"] != pytest.approx(rows[0][3], rel=1e-6)
+    assert shares["hallway_arrival_share_pooled"] != pytest.approx(rows[0].passes, rel=1e-6)
+
+
+def test_the_beta_ratio_is_mean_beta_near_hallways_over_mean_beta_elsewhere(tmp_path):
+    run = train(tmp_path / "run", "--options", "3", "--psi", "0")
+    rows = option_terminations.tabular_rows(run)
+    beta = np.load(run / "returns.npz")["termination"][0]  # trials, states, options
+    near = np.isin(np.arange(beta.shape[1]), hallway_states(FOUR_ROOMS_FROZEN, radius=1))
+    ratio = beta[:, near, :].mean(axis=1) / beta[:, ~near, :].mean(axis=1)
+    np.testing.assert_allclose([r.beta_ratio for r in rows], ratio, rtol=1e-12)
+    (line,) = option_terminations.psi_lines("run", rows, option_terminations.tabular_durations(run))
+    assert f"beta near hallways / elsewhere {ratio.mean():.2f} (mean of 9 trial-options, " in line
+    assert f"{int((ratio > 1).sum())} above 1; {int((ratio.mean(axis=1) > 1).sum())} of 3 trials" in line
+    arrays = np.load(run / "returns.npz")
+    steps = arrays["episode_lengths"][0, :, -20:]  # 20 episodes: all of them
+    assert f"{steps.sum() / (arrays['option_switches'][0].sum() + 60):.1f} steps between changes" in line
 
 
 def test_a_folder_that_is_not_a_run_is_a_one_line_error(tmp_path, capsys, monkeypatch):

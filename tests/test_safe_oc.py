@@ -288,3 +288,24 @@ def test_cli_writes_the_run_directory(tmp_path, capsys):
                 "option_switches_per_episode"):  # fmt: skip
         assert key in runs[0]
     assert np.isfinite(runs[0]["exact_start_return_mean"])
+
+
+@pytest.mark.slow
+def test_option_critic_preset_ends_options_near_hallways_in_bacons_four_rooms():
+    """Bacon et al. (2017)'s picture, in its original strength: on their domain (no reward noise, 1/3 of the moves to
+    a random neighbour) their settings (``--preset option-critic``, scaled to the goal reward of 50) give every
+    trial's options a higher mean beta within one step of a hallway than elsewhere (20 of 20 measured, ratio 1.05;
+    their own code: 20 of 20, 1.035, benchmarks/RESULTS.md), and the doorway cells alone show no such rise."""
+    from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, hallway_states
+    from safevar.tabular.presets import PRESETS
+
+    model = build_model(FOUR_ROOMS_FROZEN, 1 / 3, "neighbour", 0.0, 50.0)
+    config = safe_oc.Config(**PRESETS["safe-oc"]["option-critic"], psi=0.0, trials=20, seed=1)
+    beta = safe_oc.train(config, model).termination  # trials, states, options
+    assert beta.min() >= 0.5 - 1e-12  # the advantage against the best option is <= 0: beta only rises
+    ratios = {}
+    for radius in (0, 1):
+        near = np.isin(np.arange(beta.shape[1]), hallway_states(FOUR_ROOMS_FROZEN, radius=radius))
+        ratios[radius] = (beta[:, near, :].mean(axis=1) / beta[:, ~near, :].mean(axis=1)).mean(axis=1)
+    assert (ratios[1] > 1).sum() >= 18 and ratios[1].mean() > 1.03
+    assert 0.98 < ratios[0].mean() < 1.02

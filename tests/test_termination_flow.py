@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from safevar.envs.four_rooms import build_model, hallway_states
-from safevar.tabular.option_model import hallway_shares, termination_flow
+from safevar.tabular.option_model import hallway_beta_ratio, hallway_shares, termination_flow
 from safevar.tabular.safe_oc import cell_visits
 
 
@@ -82,3 +82,10 @@ def test_hallway_shares_by_hand():
     assert shares["arrival_share_pooled"] == pytest.approx(3.0 / 12.0)
     never = hallway_shares(arrivals, np.zeros_like(terminations), np.array([1]))
     assert np.isnan(never["termination_share"]).all()
+
+
+def test_beta_ratio_is_each_options_mean_beta_near_over_elsewhere():
+    beta = np.array([[0.2, 0.5], [0.4, 0.5], [0.1, 0.9], [0.3, 0.1]])  # 4 states, 2 options
+    got = hallway_beta_ratio(beta, np.array([0, 1]))
+    np.testing.assert_allclose(got["beta_ratio"], [0.3 / 0.2, 0.5 / 0.5])
+    assert got["beta_ratio_pooled"] == pytest.approx(0.4 / 0.35)

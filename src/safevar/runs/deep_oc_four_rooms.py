@@ -138,16 +138,18 @@ def hallway_figures(model: TabularModel, layout: str, options: dict[str, np.ndar
     the share of its expected terminations, and of its expected arrivals, in the cells within
     :data:`HALLWAY_RADIUS` of a hallway of ``layout`` (:func:`safevar.envs.four_rooms.hallway_states`), and both
     pooled over the options (keys ``hallway_<name>`` of :func:`~safevar.tabular.option_model.hallway_shares`); NaN
-    where the options may never reach the goal. ``options``: the tables of :func:`options_of`."""
+    where the options may never reach the goal; and each option's mean beta there against elsewhere
+    (:func:`~safevar.tabular.option_model.hallway_beta_ratio`). ``options``: the tables of :func:`options_of`."""
     from safevar.envs.four_rooms import hallway_states
-    from safevar.tabular.option_model import hallway_shares, termination_flow
+    from safevar.tabular.option_model import hallway_beta_ratio, hallway_shares, termination_flow
 
     tables = (options["intra_policy"], options["termination"], options["option_policy"])
     try:
         flow = termination_flow(model, *tables)
     except np.linalg.LinAlgError:
         flow = (np.full(tables[1].shape, np.nan), np.full(tables[1].shape, np.nan))
-    shares = hallway_shares(*flow, hallway_states(layout, HALLWAY_RADIUS))
+    near = hallway_states(layout, HALLWAY_RADIUS)
+    shares = {**hallway_shares(*flow, near), **hallway_beta_ratio(options["termination"], near)}
     return {f"hallway_{name}": value for name, value in shares.items()}
 
 
@@ -236,8 +238,8 @@ def summary_fields(point: Any) -> dict[str, Any]:
         "test_discounted_return_std_within": float(np.mean(returns.std(axis=1, ddof=1))),
         "test_return_mean": float(_merged(point, "test_returns").mean()),
     })  # fmt: skip
-    if "hallway_termination_share" in point.arrays[0]:  # jobs written before it have none
-        for name in ("termination_share", "arrival_share"):
+    for name in ("termination_share", "arrival_share", "beta_ratio"):
+        if f"hallway_{name}" in point.arrays[0]:  # jobs written before them have none
             fields[f"hallway_{name}_per_trial"] = _merged(point, f"hallway_{name}").tolist()
             pooled = _merged(point, f"hallway_{name}_pooled")
             fields[f"hallway_{name}_pooled_per_trial"] = pooled.tolist()

@@ -81,6 +81,18 @@ def hallway_shares(arrivals: NDArray, terminations: NDArray, near: NDArray) -> d
         }
 
 
+def hallway_beta_ratio(termination: NDArray, near: NDArray) -> dict[str, NDArray[np.float64] | float]:
+    """The termination map itself, unweighted by visits: per option ``[W]`` its mean beta over the states ``near``
+    divided by its mean beta over the other states (above 1: it terminates more near hallways, the Option-Critic
+    picture), and pooled over the options (a float). ``termination``: ``beta(s, w)`` ``[S, W]``."""
+    mask = np.zeros(termination.shape[0], dtype=bool)
+    mask[near] = True
+    return {
+        "beta_ratio": termination[mask].mean(0) / termination[~mask].mean(0),
+        "beta_ratio_pooled": float(termination[mask].mean() / termination[~mask].mean()),
+    }
+
+
 def flat_policy(intra_policy: NDArray) -> NDArray[np.float64]:
     """``pi(a|s, w)`` ``[S, W, A]`` as a policy ``[S * W, A]`` on :func:`option_model`'s states."""
     S, W, A = intra_policy.shape

@@ -18,6 +18,21 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "safe-oc": {
         "paper": {},
         "frontier": {"episodes": 20000, "lr_intra": 0.01},
+        # Bacon et al. (2017)'s tabular Option-Critic on Four Rooms (lr 0.5 / 0.25 / 0.25, temperature 0.01, softmax
+        # on Q_Omega at 0.01, constant critic steps, 1000 episodes) for a goal reward of 50 where theirs is 1: the
+        # policy and termination steps and the option temperature act on values 50 times larger, so they are scaled
+        # by 1/50 (0.25 -> 0.005, 0.01 -> 0.5; an intra-option logit moves by lr_intra / temperature per unit of
+        # advantage, so scaling lr_intra is enough); the critics' constant steps are scale-free.
+        "option-critic": {
+            "episodes": 1000,
+            "lr_critic": 0.5,
+            "lr_intra": 0.005,
+            "lr_term": 0.005,
+            "temperature": 0.01,
+            "policy_over_options": "softmax-q",
+            "option_temperature": 0.5,
+            "critic_bias": "keep",
+        },
     },
 }
 
