@@ -135,7 +135,7 @@ def random_batch(
     options = torch.randint(0, W, (1, rows), generator=gen)
     previous = torch.randint(0, W, (1, rows), generator=gen)
     with torch.no_grad():
-        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination)
+        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination, obs)
         logp_old = nets.agent.log_prob(heads, options, actions) + 0.1 * torch.randn(1, rows, generator=gen)
     carried = torch.rand(1, rows, generator=gen) < 0.7
     return Minibatch(
@@ -412,6 +412,26 @@ def test_saturated_terminations_and_a_dominant_option_are_logged_once_per_trial(
     assert [r.getMessage().split(": ", 1)[1] for r in caplog.records] == ["option 1 takes 97% of the steps"]
 
 
+def test_termination_on_the_observation_is_one_logit_per_one_hot_state():
+    """termination_input="observation": beta reads the flattened observation through a linear head, so on a one-hot
+    map beta(s, w) = sigmoid(weight[s, w] + bias[w]), whatever the torso's weights."""
+    config = dataclasses.replace(TINY, termination_input="observation", options=3)
+    space = gym.spaces.Discrete(4)
+    nets = Networks(config, [1, 2], (6,), space)
+    assert tuple(nets.termination.head.weight.shape) == (2, 6, 3)
+    with torch.no_grad():
+        nets.termination.head.weight.normal_(generator=torch.Generator().manual_seed(0))
+        obs = torch.eye(6)[None].expand(2, 6, 6).contiguous()  # every trial, every state once
+        beta = nets.evaluate(obs)[0].beta
+        expected = torch.sigmoid(nets.termination.head.weight + nets.termination.head.bias)
+        torch.testing.assert_close(beta, expected)
+        for parameter in nets.agent.torso.parameters():
+            parameter.add_(1.0)
+        torch.testing.assert_close(nets.evaluate(obs)[0].beta, expected)
+    default = Networks(TINY, [1, 2], (6,), space)  # the torso's features, as before
+    assert default.termination.head.weight.shape[1] == default.agent.torso.features
+
+
 # --------------------------------------------------------------------------------------------------- config
 @pytest.mark.parametrize(
     ("changes", "message"),
@@ -426,6 +446,7 @@ def test_saturated_terminations_and_a_dominant_option_are_logged_once_per_trial(
         ({"num_minibatches": 5}, "divisible"),
         ({"psi": 0.1, "variance_critic": False}, "needs the variance critic"),
         ({"termination_learning_rate": -1.0}, "termination_learning_rate"),
+        ({"termination_input": "pixels"}, "termination_input must be features or observation"),
     ],
 )
 def test_config_rejects_bad_values_with_one_line(changes, message):

@@ -164,7 +164,7 @@ def _batch(nets: Networks, config: Config, rows: int = 16) -> Minibatch:
     previous = torch.randint(0, config.options, (1, rows), generator=gen)
     carried = torch.arange(rows)[None] % 4 != 0  # every fourth row an episode start
     with torch.no_grad():
-        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination)
+        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination, obs)
         actions = heads.intra.gather(2, options[..., None, None].expand(1, rows, 1, 2)).squeeze(2)
         logp_old = nets.agent.log_prob(heads, options, actions)
     noise = lambda *shape: torch.randn(*shape, generator=gen)  # noqa: E731
@@ -388,7 +388,7 @@ def _per_row_surrogate(log_ratio: torch.Tensor, adv: torch.Tensor, config: Confi
 def _multi(nets: Networks, mb: Minibatch, weight: torch.Tensor, log_rho: torch.Tensor) -> Minibatch:
     with torch.no_grad():
         features = nets.agent.torso(mb.obs)
-        heads = nets.agent.option_heads(features, nets.termination)
+        heads = nets.agent.option_heads(features, nets.termination, mb.obs)
         logp_all, q_all = nets.agent.log_prob_all(heads, mb.actions), nets.agent.q(mb.obs, features)
     return mb._replace(multi=torch.stack([weight, log_rho, logp_all, q_all], 2))
 
@@ -401,7 +401,7 @@ def test_multi_update_with_the_running_option_alone_gives_the_plain_losses():
     mb = _batch(nets, config)
     mb = mb._replace(actions=mb.actions + 0.4)  # off the means, so that the log-std counts
     with torch.no_grad():  # log_prob_all's running column is log_prob
-        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination)
+        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination, mb.obs)
         mb = mb._replace(logp_old=nets.agent.log_prob(heads, mb.options, mb.actions))
         torch.testing.assert_close(
             nets.agent.log_prob_all(heads, mb.actions).gather(-1, mb.options[..., None]).squeeze(-1),
@@ -425,7 +425,7 @@ def test_an_option_that_never_ran_learns_only_with_multi_updates():
     mb = _batch(nets, config)
     mb = mb._replace(options=torch.zeros_like(mb.options), previous=torch.zeros_like(mb.previous))
     with torch.no_grad():
-        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination)
+        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination, mb.obs)
         mb = mb._replace(actions=heads.intra[:, :, 0] + 0.3, logp_old=torch.zeros(1, mb.obs.shape[1]))
         beta = heads.beta.numpy().astype(np.float64)[0]
         mu = heads.mu_logits.softmax(-1).numpy().astype(np.float64)[0]
@@ -445,7 +445,7 @@ def test_an_option_that_never_ran_learns_only_with_multi_updates():
 
     # the loss is each option's clipped surrogate on r_w rho_w, weighted (here: the hand-made sum of two PPO losses)
     with torch.no_grad():
-        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination)
+        heads = nets.agent.option_heads(nets.agent.torso(mb.obs), nets.termination, mb.obs)
         log_ratio = nets.agent.log_prob_all(heads, mb.actions) + mb.multi[:, :, 1]
         expected = sum(
             (mb.multi[:, :, 0, w] * _per_row_surrogate(log_ratio[..., w], mb.advantages, config)).mean(1)
@@ -500,7 +500,7 @@ def test_log_prob_all_of_a_discrete_space_is_log_prob_per_option():
     obs = torch.randn(1, 12, 3, generator=gen)
     actions = torch.randint(0, 5, (1, 12), generator=gen).float()
     with torch.no_grad():
-        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination)
+        heads = nets.agent.option_heads(nets.agent.torso(obs), nets.termination, obs)
         every = nets.agent.log_prob_all(heads, actions)
         for w in range(3):
             options = torch.full((1, 12), w)

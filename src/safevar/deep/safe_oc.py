@@ -256,6 +256,12 @@ class Config(ppo.PPOConfig):
         "push on mu however small the options' value gaps); false: raw, in normalised-reward units",
     )
     initial_beta: float = arg(0.5, "termination probability at initialisation, in (0, 1)")
+    termination_input: str = arg(
+        "features",
+        "what the termination head reads: features (the torso's, detached) or observation (the flattened "
+        "observation itself, a linear head: on a one-hot map one logit per state and option, the tabular "
+        "Option-Critic's terminations, which do not generalise to neighbouring cells)",
+    )
     termination_floor: float = arg(
         0.0,
         "a floor f in [0, 1) under every termination, beta = f + (1 - f) sigmoid(.): no option runs for more than "
@@ -322,6 +328,10 @@ class Config(ppo.PPOConfig):
         for name in ("option_ent_coef", "deliberation_cost"):
             check(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
         check(0 < self.initial_beta < 1, f"initial_beta must be in (0, 1), got {self.initial_beta}")
+        check(
+            self.termination_input in ("features", "observation"),
+            f"termination_input must be features or observation, got {self.termination_input!r}",
+        )
         check(
             math.isfinite(self.termination_floor) and 0 <= self.termination_floor < 1,
             f"termination_floor must be in [0, 1), got {self.termination_floor}",
@@ -496,10 +506,10 @@ class Agent(nn.Module):
         self.critic_torso = None if config.shared_torso else make_torso(kind, generators, obs_shape, hidden)
         self.q_head = _head(generators, features, W, 1.0)
 
-    def option_heads(self, features: torch.Tensor, termination: Termination) -> Heads:
+    def option_heads(self, features: torch.Tensor, termination: Termination, obs: torch.Tensor) -> Heads:
         k, n = features.shape[:2]
         intra = self.intra(features).view(k, n, self.options, self.n_actions)
-        return Heads(intra, termination(features.detach()), self.mu(features))
+        return Heads(intra, termination(features.detach(), obs), self.mu(features))
 
     def q(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         """``Q(s, .)`` ``[K, n, W]``; ``features`` are the torso's (used when the torso is shared)."""
@@ -544,15 +554,20 @@ class Termination(nn.Module):
         initial_beta: float,
         gain: float = DEFAULT_HEAD_GAIN,
         floor: float = 0.0,
+        on_observation: bool = False,
     ) -> None:
         super().__init__()
         self.head = _head(generators, features, options, gain)
-        self.floor = floor
+        self.floor, self.on_observation = floor, on_observation
         with torch.no_grad():
             self.head.bias.fill_(math.log(initial_beta / (1.0 - initial_beta)))
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        beta = torch.sigmoid(self.head(features))
+    def forward(self, features: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """``beta [K, n, W]`` from the torso's ``features`` or, with ``on_observation``, from ``obs [K, n, ...]``."""
+        if self.on_observation and obs is None:
+            raise ValueError("this termination head reads the observation: pass obs")
+        x = obs.flatten(2).to(features.dtype) if self.on_observation else features
+        beta = torch.sigmoid(self.head(x))
         return self.floor + (1.0 - self.floor) * beta if self.floor else beta
 
 
@@ -582,9 +597,10 @@ class Networks:
         n_actions = int(np.prod(action_space.shape)) if continuous else int(action_space.n)
         self.agent = Agent(config, generators, obs_shape, n_actions, continuous)
         features = self.agent.torso.features
+        on_observation = config.termination_input == "observation"
         self.termination = Termination(
-            generators, features, config.options, config.initial_beta, config.option_head_gain,
-            config.termination_floor,
+            generators, int(np.prod(obs_shape)) if on_observation else features, config.options,
+            config.initial_beta, config.option_head_gain, config.termination_floor, on_observation,
         )  # fmt: skip
         # Built last, so that it never changes the others' initialisation.
         self.sigma = (
@@ -598,7 +614,7 @@ class Networks:
     def evaluate(self, obs: torch.Tensor) -> tuple[Heads, torch.Tensor, torch.Tensor]:
         """Heads, ``Q [K, n, W]`` and ``sigma [K, n, W]`` (zeros without a variance critic) at ``obs``."""
         features = self.agent.torso(obs)
-        heads = self.agent.option_heads(features, self.termination)
+        heads = self.agent.option_heads(features, self.termination, obs)
         q = self.agent.q(obs, features)
         sigma = self.sigma(obs, features) if self.sigma is not None else torch.zeros_like(q)
         return heads, q, sigma
@@ -957,7 +973,7 @@ def _rollout(part: _Group) -> dict[str, Any]:
         with torch.no_grad():
             x = pad_rows(torch.from_numpy(obs))
             features = agent.torso(x)
-            heads = agent.option_heads(features, state.nets.termination)
+            heads = agent.option_heads(features, state.nets.termination, x)
         intra = heads.intra[:, :n_envs].numpy().astype(np.float64)  # [K, E, W, A]
         beta = heads.beta[:, :n_envs].numpy().astype(np.float64)
         mu = _softmax(heads.mu_logits[:, :n_envs].numpy().astype(np.float64))
@@ -1045,7 +1061,7 @@ def losses(config: Config, nets: Networks, mb: Minibatch) -> dict[str, torch.Ten
     - option_ent_coef option_policy_entropy``.
     """
     features = nets.agent.torso(mb.obs)
-    heads = nets.agent.option_heads(features, nets.termination)
+    heads = nets.agent.option_heads(features, nets.termination, mb.obs)
     # Intra-option policies (eq. 5): PPO's clipped surrogate on the penalised advantage.
     log_ratio = nets.agent.log_prob(heads, mb.options, mb.actions) - mb.logp_old
     multi = config.option_multi_update > 0
@@ -1359,7 +1375,7 @@ def evaluate(
         while (counts < quota).any():
             with torch.no_grad():
                 x = torch.from_numpy(normalise_obs(obs[None].astype(np.float64), rms, config.clip_obs))
-                heads = agent.option_heads(agent.torso(x), nets.termination)
+                heads = agent.option_heads(agent.torso(x), nets.termination, x)
             intra = heads.intra.numpy().astype(np.float64)
             beta, mu = (
                 heads.beta.numpy().astype(np.float64),
