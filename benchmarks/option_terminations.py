@@ -33,14 +33,13 @@ class Row(NamedTuple):
     trial: int
     ends: float  # share of the expected terminations near hallways, pooled over the options
     passes: float  # share of the expected arrivals there
-    beta_ratio: (
-        list[float] | None
-    )  # per option: mean beta near hallways / mean beta elsewhere (None: not recorded)
+    # per option: mean beta near hallways / mean beta elsewhere (None: not recorded)
+    beta_ratio: list[float] | None
 
 
-def tabular_rows(run: Path) -> list[Row]:
+def tabular_rows(run: Path) -> tuple[list[Row], dict[str, float]]:
     """The rows of a tabular Safe OC run, on the run's own map, slip and rewards (its ``config.json``), one per trial
-    of each psi."""
+    of each psi; and per psi the steps between changes of the active option over each trial's last 100 episodes."""
     found = read_tabular_run(run, "safe-oc")
     if found is None:
         raise ValueError(f"{run}: not a tabular Safe OC run (config.json of safe-oc and returns.npz)")
@@ -49,8 +48,11 @@ def tabular_rows(run: Path) -> list[Row]:
         raise ValueError(f"{run}: hallways are defined on {ENV_ID}, this run is on {record['env']}")
     model = model_for(record["env"], record["env_kwargs"])
     layout = resolve_layout(record["env_kwargs"].get("layout", FOUR_ROOMS_FROZEN))
-    rows = []
+    rows, durations = [], {}
     for i, config in enumerate(configs):
+        lengths = arrays["episode_lengths"][i, :, -100:]
+        switches = arrays["option_switches"][i, :, -100:].sum()
+        durations[psi_text(config["psi"])] = lengths.sum() / (switches + lengths.size)
         for k in range(arrays["termination"].shape[1]):
             tables = {name: arrays[name][i, k] for name in ("intra_policy", "termination", "option_policy")}
             shares = hallway_figures(model, layout, tables)
@@ -63,19 +65,7 @@ def tabular_rows(run: Path) -> list[Row]:
                     shares["hallway_beta_ratio"].tolist(),
                 )
             )
-    return rows
-
-
-def tabular_durations(run: Path) -> dict[str, float]:
-    """Per psi of a tabular run: steps between changes of the active option over each trial's last 100 episodes."""
-    _, configs, _, arrays = read_tabular_run(run, "safe-oc")
-    durations = {}
-    for i, config in enumerate(configs):
-        lengths = arrays["episode_lengths"][i, :, -100:]
-        durations[psi_text(config["psi"])] = lengths.sum() / (
-            arrays["option_switches"][i, :, -100:].sum() + lengths.size
-        )
-    return durations
+    return rows, durations
 
 
 def deep_rows(run: Path) -> list[Row]:
@@ -126,9 +116,8 @@ def main() -> None:
     for run in args.runs:
         if not (run / "returns.npz").is_file() and not (run / "summary.json").is_file():
             parser.error(f"{run}: neither a tabular Safe OC run (returns.npz) nor a deep run (summary.json)")
-        tabular = (run / "returns.npz").exists()
         try:
-            rows = tabular_rows(run) if tabular else deep_rows(run)
+            rows, durations = tabular_rows(run) if (run / "returns.npz").exists() else (deep_rows(run), {})
         except ValueError as error:
             parser.error(str(error))
         if not rows:
@@ -137,7 +126,7 @@ def main() -> None:
             print(
                 f"| {run.name} | {r.psi} | {r.trial} | {r.ends:.3f} | {r.passes:.3f} | {r.ends / r.passes:.2f} |"
             )
-        summaries += psi_lines(run.name, rows, tabular_durations(run) if tabular else {})
+        summaries += psi_lines(run.name, rows, durations)
     print("\n".join(["", *summaries]))
 
 

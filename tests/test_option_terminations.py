@@ -36,7 +36,7 @@ def test_one_row_per_trial_on_the_runs_own_environment(tmp_path):
         "--slip-mode",
         "neighbour",
     )
-    rows = option_terminations.tabular_rows(run)
+    rows, durations = option_terminations.tabular_rows(run)
     assert [(r.psi, r.trial) for r in rows] == [(p, k) for p in ("0", "0,0.01") for k in range(3)]
     arrays = np.load(run / "returns.npz")
     own = FourRoomsEnv(slip=0.3, slip_mode="neighbour").model
@@ -55,12 +55,12 @@ def test_one_row_per_trial_on_the_runs_own_environment(tmp_path):
 
 def test_the_beta_ratio_is_mean_beta_near_hallways_over_mean_beta_elsewhere(tmp_path):
     run = train(tmp_path / "run", "--options", "3", "--psi", "0")
-    rows = option_terminations.tabular_rows(run)
+    rows, durations = option_terminations.tabular_rows(run)
     beta = np.load(run / "returns.npz")["termination"][0]  # trials, states, options
     near = np.isin(np.arange(beta.shape[1]), hallway_states(FOUR_ROOMS_FROZEN, radius=1))
     ratio = beta[:, near, :].mean(axis=1) / beta[:, ~near, :].mean(axis=1)
     np.testing.assert_allclose([r.beta_ratio for r in rows], ratio, rtol=1e-12)
-    (line,) = option_terminations.psi_lines("run", rows, option_terminations.tabular_durations(run))
+    (line,) = option_terminations.psi_lines("run", rows, durations)
     assert f"beta near hallways / elsewhere {ratio.mean():.2f} (mean of 9 trial-options, " in line
     assert f"{int((ratio > 1).sum())} above 1; {int((ratio.mean(axis=1) > 1).sum())} of 3 trials" in line
     arrays = np.load(run / "returns.npz")
