@@ -432,6 +432,32 @@ def test_termination_on_the_observation_is_one_logit_per_one_hot_state():
     assert default.termination.head.weight.shape[1] == default.agent.torso.features
 
 
+@pytest.mark.parametrize("learn_bias", [False, True])
+def test_a_fixed_termination_bias_leaves_the_states_never_stood_in_at_their_initial_beta(learn_bias):
+    """learn_termination_bias=false with one logit per one-hot state: a state's termination moves on that state's
+    own eq. 6 gradient only, so the goal (never a state the agent acts in) keeps its initial beta; a learned bias
+    moves it with every other state's gradient."""
+    config = dataclasses.replace(
+        TINY, env="safevar-test/CorridorOneHot-v0", termination_input="observation", termination_optimizer="sgd",
+        termination_learning_rate=5.0, learn_termination_bias=learn_bias, total_steps=1024,
+    )  # fmt: skip
+    nets = Networks(config, [config.seed], (6,), gym.spaces.Discrete(4))
+    names = [name for name, _ in nets.termination.named_parameters()]
+    assert names == (["head.weight", "head.bias"] if learn_bias else ["head.weight"])
+    initial = nets.evaluate(torch.eye(6)[None])[0].beta[0].detach()
+    params = train(config).parameters
+    logits = params["termination.head.weight"].T  # [states, options]: a one-hot input picks one row
+    logits = logits + (params["termination.head.bias"] if learn_bias else 0.0)
+    final = torch.sigmoid(torch.as_tensor(logits))
+    goal = int(np.flatnonzero(FourRoomsEnv(**CORRIDOR_KWARGS).model.terminal)[0])
+    moved = (final - initial).abs().max(1).values
+    assert moved[:goal].min() > 1e-3  # every state the agent stands in has moved
+    if learn_bias:
+        assert moved[goal] > 1e-3
+    else:
+        torch.testing.assert_close(final[goal], initial[goal], rtol=0, atol=1e-6)
+
+
 # --------------------------------------------------------------------------------------------------- config
 @pytest.mark.parametrize(
     ("changes", "message"),

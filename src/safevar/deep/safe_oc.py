@@ -94,7 +94,10 @@ Updates (in one backward pass per minibatch, every trial on its own rows):
 
 Initialisation: the mu and termination heads are orthogonal with gain 0.01 (biases 0 and ``logit(initial_beta)``),
 so mu starts uniform to 4 digits (its entropy is ln W at the first iteration); ``option_head_scale`` sets that
-gain (DAC's 1e-3).
+gain (DAC's 1e-3). ``learn_termination_bias=false`` keeps the termination bias at ``logit(initial_beta)``: with
+``termination_input="observation"`` on a one-hot map every (state, option) logit then moves on its own state's
+eq. 6 gradient only, the tabular Option-Critic's terminations (a learned bias sums every state's gradient and lifts
+beta everywhere at once).
 
 ``psi`` is one number or one value per option (``psi_w``, the paper's future work): ``psi_w`` weighs sigma
 wherever option ``w``'s own value enters (its intra-option advantage, its termination, its ``X`` in eq. 7).
@@ -261,6 +264,12 @@ class Config(ppo.PPOConfig):
         "what the termination head reads: features (the torso's, detached) or observation (the flattened "
         "observation itself, a linear head: on a one-hot map one logit per state and option, the tabular "
         "Option-Critic's terminations, which do not generalise to neighbouring cells)",
+    )
+    learn_termination_bias: bool = arg(
+        True,
+        "learn the termination head's bias; false fixes it at logit(initial_beta), so that with termination_input "
+        "observation on a one-hot map each state's logit moves on that state's own eq. 6 advantages only, as the "
+        "tabular Option-Critic's (a learned bias takes every state's gradient and lifts beta everywhere at once)",
     )
     termination_floor: float = arg(
         0.0,
@@ -544,7 +553,8 @@ class Agent(nn.Module):
 
 class Termination(nn.Module):
     """``beta(s, w) = sigmoid(head(features))`` (with ``termination_floor`` f: ``f + (1 - f) sigmoid(.)``),
-    initialised near ``initial_beta`` (then ``f + (1 - f) initial_beta``) everywhere."""
+    initialised near ``initial_beta`` (then ``f + (1 - f) initial_beta``) everywhere; with ``learn_bias`` false
+    the head's bias stays at ``logit(initial_beta)``."""
 
     def __init__(
         self,
@@ -555,12 +565,17 @@ class Termination(nn.Module):
         gain: float = DEFAULT_HEAD_GAIN,
         floor: float = 0.0,
         on_observation: bool = False,
+        learn_bias: bool = True,
     ) -> None:
         super().__init__()
         self.head = _head(generators, features, options, gain)
         self.floor, self.on_observation = floor, on_observation
         with torch.no_grad():
             self.head.bias.fill_(math.log(initial_beta / (1.0 - initial_beta)))
+        if not learn_bias:  # a buffer, not a parameter: no optimiser sees it and no checkpoint holds it
+            bias = self.head.bias.detach().clone()
+            del self.head.bias
+            self.head.register_buffer("bias", bias)
 
     def forward(self, features: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
         """``beta [K, n, W]`` from the torso's ``features`` or, with ``on_observation``, from ``obs [K, n, ...]``."""
@@ -601,6 +616,7 @@ class Networks:
         self.termination = Termination(
             generators, int(np.prod(obs_shape)) if on_observation else features, config.options,
             config.initial_beta, config.option_head_gain, config.termination_floor, on_observation,
+            config.learn_termination_bias,
         )  # fmt: skip
         # Built last, so that it never changes the others' initialisation.
         self.sigma = (
