@@ -19,9 +19,12 @@ on the run's own map, slip and rewards:
   arrival-weighted correlation of its ``A`` with the exact one: how well the advantage the agent learns from tracks
   the advantage of the options it has.
 
-It prints one markdown row per trial (pooled over its options) and a line per run and psi.
+It prints one markdown row per trial (pooled over its options) and a line per run and psi; ``--figure PNG`` draws,
+per run and psi, the termination map relative to each option's own mean beta (the mean over the trials' options
+of ``beta(s, w) / mean_s beta(s, w)``), the cells near hallways outlined: the Option-Critic picture is a ring of red
+around the doorways.
 
-    PYTHONPATH=src .venv/bin/python benchmarks/termination_advantage.py RUN [RUN ...]
+    PYTHONPATH=src .venv/bin/python benchmarks/termination_advantage.py RUN [RUN ...] [--figure PNG]
 """
 
 from __future__ import annotations
@@ -51,6 +54,11 @@ class Row(NamedTuple):
     push_learned: tuple[float, float] | None  # the agent's own critic, mu baseline (deep runs)
     correlation: float | None  # arrival-weighted correlation of the learned A with the exact A (deep runs)
     follows: float  # arrival-weighted correlation of logit beta with -A (mu baseline): do the terminations follow it
+    relative_beta: (
+        np.ndarray
+    )  # [S]: the mean over the options of beta(s, w) / (option w's mean beta over the states)
+    model: TabularModel  # the trial's own map (for --figure)
+    near: np.ndarray  # the states within one step of a hallway
 
 
 def exact_option_values(model: TabularModel, tables: dict[str, np.ndarray], gamma: float) -> np.ndarray:
@@ -112,6 +120,9 @@ def trial_row(
         learned,
         corr,
         follows,
+        (beta / beta.mean(0)).mean(1),
+        model,
+        near,
     )
 
 
@@ -184,6 +195,42 @@ def psi_lines(name: str, rows: list[Row]) -> list[str]:
     return lines
 
 
+def draw(panels: list[tuple[str, list[Row]]], path: Path) -> None:
+    """One map per (run, psi): the mean relative beta of its trials, near-hallway cells outlined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    from safevar.io import save_figure
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4), squeeze=False)
+    maps = [np.mean([r.relative_beta for r in rows], axis=0) for _, rows in panels]
+    spread = max(float(np.nanmax(np.abs(m - 1.0))) for m in maps)
+    for ax, (title, rows), values in zip(axes[0], panels, maps, strict=True):
+        model = rows[0].model
+        grid = np.full(model.grid_shape, np.nan)
+        grid[model.cells[:, 0], model.cells[:, 1]] = values
+        cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.25")
+        image = ax.imshow(grid, cmap=cmap, vmin=1 - spread, vmax=1 + spread, interpolation="nearest")
+        for s in rows[0].near:
+            i, j = model.cells[s]
+            ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="black", lw=1.2))
+        for s in np.flatnonzero(model.terminal):
+            i, j = model.cells[s]
+            ax.text(j, i, "G", ha="center", va="center", fontsize=10, weight="bold", color="darkgreen")
+        mask = np.isin(np.arange(len(values)), rows[0].near)
+        ratio = values[mask].mean() / values[~mask].mean()
+        ax.set_title(f"{title}\n{len(rows)} trials; near hallways / elsewhere {ratio:.3f}", fontsize=9)
+        ax.set_xlabel("column")
+        ax.set_ylabel("row")
+        fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="beta / the option's mean beta")
+    fig.suptitle("Where the options end: beta relative to each option's mean (black: cells near a hallway)")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
 def cell(pair: tuple[float, float] | None) -> str:
     return "" if pair is None else f"{pair[0]:.2f} / {pair[1]:.2f}"
 
@@ -191,13 +238,14 @@ def cell(pair: tuple[float, float] | None) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--figure", type=Path, help="also draw the relative termination maps into this PNG")
     args = parser.parse_args()
     print(
         "| run | psi | trial | -A near / elsewhere, mu | max | learned critic, mu | learned vs exact A "
         "| logit beta vs -A |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    summaries = []
+    summaries, panels = [], []
     for run in args.runs:
         try:
             if (run / "returns.npz").is_file():
@@ -217,7 +265,11 @@ def main() -> None:
                 f"{cell(r.push_learned)} | {corr} | {r.follows:.2f} |"
             )
         summaries += psi_lines(run.name, rows)
+        for psi in dict.fromkeys(r.psi for r in rows):
+            panels.append((f"{run.name}, psi {psi}", [r for r in rows if r.psi == psi]))
     print("\n".join(["", *summaries]))
+    if args.figure:
+        draw(panels, args.figure)
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ def test_the_two_baselines_and_the_push_near_hallways():
     assert termination_advantage.weighted_correlation(x, 2 * x + 1, rng.uniform(size=7)) == pytest.approx(1.0)
 
 
-def test_rows_of_a_tabular_run_are_its_trials_on_its_own_environment(tmp_path):
+def test_rows_of_a_tabular_run_are_its_trials_on_its_own_environment(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     flags = ["--options", "2", "--psi", "0", "--trials", "2", "--episodes", "20", "--slip", "0.3", "--quiet"]
     assert cli.main(["train", "safe-oc", *flags, "--out", str(out)]) == 0
@@ -88,3 +88,16 @@ def test_rows_of_a_tabular_run_are_its_trials_on_its_own_environment(tmp_path):
             (w * dx * dy).sum() / np.sqrt((w * dx**2).sum() * (w * dy**2).sum())
         )
         assert row.push_learned is None and row.correlation is None
+        relative = (tables["termination"] / tables["termination"].mean(0)).mean(1)
+        np.testing.assert_allclose(row.relative_beta, relative, rtol=1e-12)
+    figure = tmp_path / "maps.png"
+    monkeypatch.setattr(sys, "argv", ["termination_advantage.py", str(out), "--figure", str(figure)])
+    capsys.readouterr()  # the training's own output
+    termination_advantage.main()
+    printed = capsys.readouterr().out
+    assert printed.count("| run | psi |") == 1 and "run, psi 0 (2 trials)" in printed
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    monkeypatch.setattr(sys, "argv", ["termination_advantage.py", str(tmp_path / "nothing")])
+    with pytest.raises(SystemExit) as exit_info:
+        termination_advantage.main()
+    assert exit_info.value.code == 2 and "neither a tabular Safe OC run" in capsys.readouterr().err
