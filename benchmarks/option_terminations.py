@@ -24,6 +24,7 @@ import numpy as np
 from safevar.config import psi_text
 from safevar.envs import ENV_ID
 from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, resolve_layout
+from safevar.envs.model import TabularModel
 from safevar.runs.deep_oc_four_rooms import hallway_figures
 from safevar.runs.rundir import model_for, read_tabular_run
 
@@ -37,9 +38,9 @@ class Row(NamedTuple):
     beta_ratio: list[float] | None
 
 
-def tabular_rows(run: Path) -> tuple[list[Row], dict[str, float]]:
-    """The rows of a tabular Safe OC run, on the run's own map, slip and rewards (its ``config.json``), one per trial
-    of each psi; and per psi the steps between changes of the active option over each trial's last 100 episodes."""
+def read_four_rooms_run(run: Path) -> tuple[list[dict], dict[str, np.ndarray], TabularModel, str]:
+    """A tabular Safe OC run on Four Rooms: its per-psi configs, its arrays (``returns.npz``), the model of its own
+    map, slip and rewards (its ``config.json``) and its map; a ValueError for another run or env."""
     found = read_tabular_run(run, "safe-oc")
     if found is None:
         raise ValueError(f"{run}: not a tabular Safe OC run (config.json of safe-oc and returns.npz)")
@@ -47,7 +48,13 @@ def tabular_rows(run: Path) -> tuple[list[Row], dict[str, float]]:
     if record["env"] != ENV_ID:
         raise ValueError(f"{run}: hallways are defined on {ENV_ID}, this run is on {record['env']}")
     model = model_for(record["env"], record["env_kwargs"])
-    layout = resolve_layout(record["env_kwargs"].get("layout", FOUR_ROOMS_FROZEN))
+    return configs, arrays, model, resolve_layout(record["env_kwargs"].get("layout", FOUR_ROOMS_FROZEN))
+
+
+def tabular_rows(run: Path) -> tuple[list[Row], dict[str, float]]:
+    """The rows of a tabular Safe OC run, on the run's own map, slip and rewards (its ``config.json``), one per trial
+    of each psi; and per psi the steps between changes of the active option over each trial's last 100 episodes."""
+    configs, arrays, model, layout = read_four_rooms_run(run)
     rows, durations = [], {}
     for i, config in enumerate(configs):
         lengths = arrays["episode_lengths"][i, :, -100:]

@@ -36,13 +36,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from option_terminations import read_four_rooms_run  # this folder's: the same reading of a tabular run
 from safevar.config import psi_text
-from safevar.envs import ENV_ID
-from safevar.envs.four_rooms import FOUR_ROOMS_FROZEN, hallway_states, resolve_layout
+from safevar.envs.four_rooms import hallway_states
 from safevar.envs.model import TabularModel
 from safevar.exact import evaluate
 from safevar.runs.deep_oc_four_rooms import HALLWAY_RADIUS
-from safevar.runs.rundir import model_for, read_tabular_run
 from safevar.tabular.option_model import flat_policy, option_model, termination_flow
 
 
@@ -127,16 +126,9 @@ def trial_row(
 
 
 def tabular_rows(run: Path) -> list[Row]:
-    found = read_tabular_run(run, "safe-oc")
-    if found is None:
-        raise ValueError(f"{run}: not a tabular Safe OC run (config.json of safe-oc and returns.npz)")
-    record, configs, _, arrays = found
-    if record["env"] != ENV_ID:
-        raise ValueError(f"{run}: hallways are defined on {ENV_ID}, this run is on {record['env']}")
-    model = model_for(record["env"], record["env_kwargs"])
-    near = hallway_states(
-        resolve_layout(record["env_kwargs"].get("layout", FOUR_ROOMS_FROZEN)), HALLWAY_RADIUS
-    )
+    """One row per trial of each psi of a tabular Safe OC run, on the run's own map, slip and rewards."""
+    configs, arrays, model, layout = read_four_rooms_run(run)
+    near = hallway_states(layout, HALLWAY_RADIUS)
     rows = []
     for i, config in enumerate(configs):
         for k in range(arrays["termination"].shape[1]):
