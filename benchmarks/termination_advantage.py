@@ -5,7 +5,7 @@ The termination gradient of option ``w`` at a state ``s`` it enters is ``-grad b
 = Q_Omega(s, w) - V(s)``: where ``A < 0`` the option is pushed to end. Summed over an episode the push on ``beta(s,
 w)`` is ``arrivals(s, w) * (-A(s, w))``, so options end near hallways (the Option-Critic picture) only if ``-A`` is
 larger there than elsewhere. This script computes, for each trial's final options as tables (a tabular run's
-``returns.npz``, or a deep run's checkpoints through :func:`safevar.runs.deep_oc_four_rooms.options_of_checkpoint`),
+``returns.npz``, or a deep run's checkpoints through :func:`safevar.runs.deep_oc_four_rooms.options_of`),
 on the run's own map, slip and rewards:
 
 * ``Q_Omega`` exactly (:func:`safevar.tabular.option_model.option_model`, :func:`safevar.exact.evaluate`), and ``A``
@@ -138,9 +138,8 @@ def tabular_rows(run: Path) -> list[Row]:
 
 
 def deep_rows(run: Path) -> list[Row]:
-    from safevar.deep.safe_oc import load_checkpoint, policy_from_checkpoint, tabular_options
-    from safevar.envs.four_rooms import observations_of_states
-    from safevar.runs.deep_oc_four_rooms import four_rooms_env
+    from safevar.deep.safe_oc import load_checkpoint, policy_from_checkpoint
+    from safevar.runs.deep_oc_four_rooms import four_rooms_env, options_of
 
     rows = []
     for point in json.loads((run / "summary.json").read_text())["psi"]:
@@ -152,8 +151,9 @@ def deep_rows(run: Path) -> list[Row]:
                 raise ValueError(
                     f"{run}: {config.env} is not a Four Rooms env the agent sees as one-hot or pixels"
                 )
-            obs = observations_of_states(env.model, env.obs_mode)
-            tables = tabular_options(nets, obs, rms, config.clip_obs)
+            tables = options_of(
+                nets, env, rms, config.clip_obs
+            )  # the deep Four Rooms evaluation's own tables
             near = hallway_states(env.layout, HALLWAY_RADIUS)
             learned_q = tables["q"] / config.reward_scale
             psi = psi_text(point["psi"])
