@@ -5,7 +5,8 @@ today's defaults (:data:`VARIANTS`); this script prints the command of each, and
 per trial: each option's share of the steps and the mean option duration over the last 10% of training
 (:func:`safevar.runs.deep_safe_oc_run.final_option_usage`), the option-action divergence and mu's entropy then, the
 score (mean raw return of the last 100 training episodes); with ``--copy-to`` also the runs' small files
-(summary.json, sweep.json, figures, each trial's config.json, metrics.csv and episodes.csv; never checkpoints).
+(summary.json, sweep.json, figures, each trial's config.json, metrics.csv and episodes.csv, the job records that
+``safevar report`` reads; never checkpoints).
 
     PYTHONPATH=src .venv/bin/python benchmarks/deep_oc_liveness.py --commands OUT
     PYTHONPATH=src .venv/bin/python benchmarks/deep_oc_liveness.py OUT/a-baseline OUT/b-deliberation ... \\
@@ -66,7 +67,15 @@ VARIANTS = {  # one change at a time against the defaults (a-d, f-h), combinatio
     "v-target0.02-gain1": "--termination-target 0.02 --termination-target-gain 1",
     "v-target0.1-gain1": "--termination-target 0.1 --termination-target-gain 1",
 }
-SMALL = ("summary.json", "sweep.json", "options.png", "option_usage.png", "score.png", "score_std.png")
+SMALL = (
+    "summary.json",
+    "sweep.json",
+    "evaluation.json",
+    "options.png",
+    "option_usage.png",
+    "score.png",
+    "score_std.png",
+)
 TRIAL_FILES = ("config.json", "metrics.csv", "episodes.csv")
 
 
@@ -150,12 +159,19 @@ def draw_options(run: Path, path: Path) -> None:
 
 
 def copy_small(run: Path, dest: Path) -> None:
-    """The run's small files into ``dest/<run name>/`` (same layout; no checkpoints, no TensorBoard)."""
+    """The run's small files into ``dest/<run name>/`` (same layout; no checkpoints, no TensorBoard), with the job
+    records ``safevar report`` reads (``.jobs/plan.json`` and each finished job's ``done.json`` and ``result.npz``),
+    so that the copy can be reported again."""
     out = dest / run.name
     for name in SMALL:
         if (run / name).is_file():
             out.mkdir(parents=True, exist_ok=True)
             shutil.copy2(run / name, out / name)
+    jobs = run / ".jobs"
+    for record in sorted([jobs / "plan.json", *jobs.glob("**/done.json"), *jobs.glob("**/result.npz")]):
+        if record.is_file():
+            (out / record.relative_to(run)).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(record, out / record.relative_to(run))
     if not (run / "options.png").is_file():  # a run begun before the runner drew it: drawn here from its CSVs
         draw_options(run, out / "options.png")
     for trial in sorted(run.glob("psi-*/trial-*")):
