@@ -23,6 +23,8 @@ import numpy as np
 
 from safevar.runs.deep_safe_oc_run import LIVE_DURATION, LIVE_SHARE, final_option_usage
 from safevar.runs.psi_runs import load_trial, read_table
+from safevar.sweep import PLAN_FILE, TRAIN_JOBS_DIR
+from safevar.sweep.jobs import DONE, RESULT
 
 BASE = (
     "nice -n 5 .venv/bin/safevar train deep-safe-oc --env HalfCheetah-v5 --options 2 --psi 0 --trials 5 "
@@ -167,11 +169,12 @@ def copy_small(run: Path, dest: Path) -> None:
         if (run / name).is_file():
             out.mkdir(parents=True, exist_ok=True)
             shutil.copy2(run / name, out / name)
-    jobs = run / ".jobs"
-    for record in sorted([jobs / "plan.json", *jobs.glob("**/done.json"), *jobs.glob("**/result.npz")]):
+    jobs = run / TRAIN_JOBS_DIR
+    for record in sorted([jobs / PLAN_FILE, *jobs.glob(f"**/{DONE}"), *jobs.glob(f"**/{RESULT}")]):
         if record.is_file():
-            (out / record.relative_to(run)).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(record, out / record.relative_to(run))
+            target = out / record.relative_to(run)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(record, target)
     if not (run / "options.png").is_file():  # a run begun before the runner drew it: drawn here from its CSVs
         draw_options(run, out / "options.png")
     for trial in sorted(run.glob("psi-*/trial-*")):

@@ -151,9 +151,8 @@ def deep_rows(run: Path) -> list[Row]:
                 raise ValueError(
                     f"{run}: {config.env} is not a Four Rooms env the agent sees as one-hot or pixels"
                 )
-            tables = options_of(
-                nets, env, rms, config.clip_obs
-            )  # the deep Four Rooms evaluation's own tables
+            # the deep Four Rooms evaluation's own tables
+            tables = options_of(nets, env, rms, config.clip_obs)
             near = hallway_states(env.layout, HALLWAY_RADIUS)
             learned_q = tables["q"] / config.reward_scale
             psi = psi_text(point["psi"])

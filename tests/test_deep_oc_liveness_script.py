@@ -10,11 +10,7 @@ from safevar.cli import main
 
 sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
 import deep_oc_liveness  # noqa: E402
-
-TINY = [
-    "--options", "2", "--total-steps", "256", "--num-envs", "2", "--num-steps", "64", "--num-minibatches", "2",
-    "--update-epochs", "1", "--tensorboard", "false", "--workers", "1", "--max-episode-steps", "60",
-]  # fmt: skip
+from test_deep_safe_oc_maps import TINY  # the same tiny deep-safe-oc run flags
 
 
 def test_a_copied_run_can_be_reported_again_and_holds_no_checkpoint(tmp_path, capsys):
