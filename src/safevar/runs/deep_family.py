@@ -59,8 +59,9 @@ class DeepFamily:
     - ``agent``: the agent module (see the module docstring); ``checkpoint_format`` its checkpoints' format tag.
     - ``parse_psi`` and ``psi_help``: the ``--psi`` syntax (one number, or one per option); ``distinct(psi)``: two
       psi values with one key are refused (the same folder).
-    - ``job_arrays(job, config, configs, paths, length)``: the agent's arrays of a finished job beyond the steps,
-      score and final score (option usage, test rollouts, ...).
+    - ``job_arrays(job, config, configs, paths, length, checkpoints=True)``: the agent's arrays of a finished job
+      beyond the steps, score and final score (option usage, test rollouts, ...); with ``checkpoints`` False only
+      those its trial folders' CSV files give (a copy of the run without checkpoints).
     - ``write_outputs``, ``report``, ``print_summary``: the summary and figures of a point list, what
       ``safevar report`` reads from a point, the table a train command prints.
     - ``options``: the experiment options of its sweeps, with their defaults; ``risk_knobs``: the config fields
@@ -197,7 +198,7 @@ class DeepFamily:
             return None
         base, psis, trials = self.read_sweep_file(out)
         experiment = self.experiment_of(base, psis, trials)
-        return base.env, psi_runs.collect_run(out, experiment, self.workdir_of, JOBS_DIR)
+        return base.env, psi_runs.collect_run(out, experiment, self.workdir_of, JOBS_DIR, self.read_trials)
 
     # ------------------------------------------------------------------------------------------- one job
     def run_job(self, job: JobSpec, config: Any, workdir: Path, progress: Any) -> tuple[dict, dict]:
@@ -222,6 +223,14 @@ class DeepFamily:
             for path in paths:
                 shutil.rmtree(path / "tensorboard", ignore_errors=True)
             agent.train_batch(configs, run_dirs=paths, progress=bool(progress))
+        return self.job_result(job, config, paths), ({"resumed_from_step": resumed} if resumed else {})
+
+    def job_result(self, job: JobSpec, config: Any, paths: list[Path], checkpoints: bool = True) -> dict:
+        """The arrays of the finished job ``job`` (config ``config``) from its trial folders ``paths``: steps, score
+        per iteration and final score per trial, the agent's own arrays (:attr:`job_arrays`) and a budget's; with
+        ``checkpoints`` False (the folders of a copy without them) those that need a final checkpoint are left
+        out (the test episodes a budget draws, and what the agent's ``job_arrays`` leaves out then)."""
+        configs = [dataclasses.replace(config, seed=config.seed + k) for k in job.trials]
         runs = [load_trial(path) for path in paths]
         length = min(len(r["score"]) for r in runs)
         arrays = {
@@ -229,13 +238,33 @@ class DeepFamily:
             "score": np.stack([r["score"][:length] for r in runs]),  # [trials, iterations]
             "final_score": np.array([r["final_score"] for r in runs]),  # [trials]
         }
-        arrays.update(self.job_arrays(job, config, configs, paths, length))
+        arrays.update(self.job_arrays(job, config, configs, paths, length, checkpoints=checkpoints))
         if budget_of(config):  # the multipliers' course, and the test episodes that say whether B was met
             arrays.update(budget_arrays(paths, length))
-            if "test_returns" not in arrays:
-                ckpts = [agent.load_checkpoint(c) for c in checkpoints]
+            if "test_returns" not in arrays and checkpoints:
+                agent = self.module()
+                ckpts = [agent.load_checkpoint(p / agent.CHECKPOINT_NAME) for p in paths]
                 arrays["test_returns"] = np.stack([agent.evaluate(c, BUDGET_TEST_EPISODES) for c in ckpts])
-        return arrays, ({"resumed_from_step": resumed} if resumed else {})
+        return arrays
+
+    def read_trials(self, job: JobSpec) -> dict:
+        """A finished job's arrays read again from its trial folders alone, for a copy of a run without its job
+        records and checkpoints (committed results): :meth:`job_result` without what needs a checkpoint. A
+        one-line ValueError when a trial folder lacks its metrics or has not run every iteration."""
+        config = config_from_dict(self.config_class(), job.config)
+        paths = [Path(job.workdir) / trial_folder(k) for k in job.trials]
+        for path in paths:
+            if not (path / "metrics.csv").is_file():
+                what = "no metrics.csv" if path.is_dir() else "no such trial folder"
+                raise ValueError(f"{path}: {what}, and the run has no job records: nothing to report from")
+            header, metrics = psi_runs.read_table(path / "metrics.csv")
+            done = int(metrics[-1, header.index("iteration")]) if len(metrics) else 0
+            if done < config.num_iterations:
+                raise ValueError(
+                    f"{path}: {done} of {config.num_iterations} iterations, an unfinished trial (and the run "
+                    "has no job records)"
+                )
+        return self.job_result(job, config, paths, checkpoints=False)
 
     def check(self, config: Any, env: str, env_kwargs: dict, options: dict) -> None:
         """Beyond the config's own checks: no env_kwargs, trials >= 1, test_episodes >= 0, and the environment

@@ -73,10 +73,11 @@ FINAL_FRACTION = 0.10  # the final usage is that of the last 10% of the iteratio
 
 
 def job_arrays(
-    job: JobSpec, config: Any, configs: list, paths: list[Path], length: int
+    job: JobSpec, config: Any, configs: list, paths: list[Path], length: int, checkpoints: bool = True
 ) -> dict[str, np.ndarray]:
     """Each trial's option usage, mean option duration and option-action divergence per iteration; on Four Rooms
-    the final options evaluated exactly and sampled (:func:`.deep_oc_four_rooms.checkpoint_arrays`)."""
+    and with ``checkpoints``, the final options evaluated exactly and sampled
+    (:func:`.deep_oc_four_rooms.checkpoint_arrays`)."""
     usage_names = [f"usage_option_{w}" for w in range(config.options)]
     later = ["mean_option_duration", "option_action_divergence"]
     columns = np.stack([load_columns(path, usage_names + later, optional=later)[:length] for path in paths])
@@ -86,7 +87,7 @@ def job_arrays(
         "option_divergence": columns[..., -1],
     }
     rooms = deep_oc_four_rooms.four_rooms_env(config.env, config.max_episode_steps)
-    if rooms is not None:
+    if rooms is not None and checkpoints:
         arrays.update(deep_oc_four_rooms.checkpoint_arrays(paths, rooms, configs))
     return arrays
 

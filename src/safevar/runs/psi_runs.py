@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,13 +29,25 @@ def collect_run(
     experiment: Any,
     workdir_of: Callable[[Path], Any],
     jobs_dir: str = ".jobs",
+    read_trials: Callable[[Any], dict[str, np.ndarray]] | None = None,
 ) -> list[Point]:
     """The points of the finished run ``experiment`` in ``out`` (its job files), for ``safevar report``; a one-line
-    ValueError naming the first unfinished job if any has not finished."""
+    ValueError naming the first unfinished job if any has not finished. A run without job records at all (a copy
+    of its trial folders, as committed results are) is read through ``read_trials(job)`` where given, with a line
+    on stderr saying so."""
     from safevar import sweep
     from safevar.sweep.jobs import DONE
 
     jobs = sweep.plan(experiment, out, workdir_of=workdir_of(out), state_root=out / jobs_dir)
+    if read_trials is not None and not (out / jobs_dir).exists():
+        print(
+            f"safevar: {out} has no job records ({jobs_dir}/): read from its trial folders, without what needs "
+            "the final checkpoints",
+            file=sys.stderr,
+        )
+        return with_evaluation(
+            out, sweep.collect(experiment, jobs, lambda job, state: read_trials(job)), jobs
+        )
     missing = [job.id for job, state in jobs if not (state / DONE).is_file()]
     if missing:
         raise ValueError(
@@ -104,17 +117,19 @@ def read_table(path: Path) -> tuple[list[str], np.ndarray]:
 
 def load_trial(directory: Path) -> dict[str, np.ndarray]:
     """Steps, score curve and final score (mean return of the last 100 episodes) of one finished trial, from its
-    CSV files."""
+    CSV files; in a trial folder without ``episodes.csv`` (copies of early runs kept metrics.csv alone) the final
+    score is the last iteration's score, the same mean as metrics.csv records it."""
     from safevar.deep.batch import SCORE_WINDOW
 
     header, metrics = read_table(directory / "metrics.csv")
-    _, episodes = read_table(directory / "episodes.csv")
-    returns = episodes[:, 1]
-    return {
-        "steps": metrics[:, header.index("global_step")],
-        "score": metrics[:, header.index("score")],
-        "final_score": float(np.mean(returns[-SCORE_WINDOW:])) if returns.size else float("nan"),
-    }
+    score = metrics[:, header.index("score")]
+    if (directory / "episodes.csv").is_file():
+        _, episodes = read_table(directory / "episodes.csv")
+        returns = episodes[:, 1]
+        final = float(np.mean(returns[-SCORE_WINDOW:])) if returns.size else float("nan")
+    else:
+        final = float(score[-1]) if score.size else float("nan")
+    return {"steps": metrics[:, header.index("global_step")], "score": score, "final_score": final}
 
 
 def merge_point(point: Point) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

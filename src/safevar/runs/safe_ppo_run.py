@@ -36,12 +36,15 @@ NAME = "safe-ppo"
 
 
 def job_arrays(
-    job: JobSpec, config: Any, configs: list, paths: list[Path], length: int
+    job: JobSpec, config: Any, configs: list, paths: list[Path], length: int, checkpoints: bool = True
 ) -> dict[str, np.ndarray]:
     """On FrozenPointMass the test rollouts for the heat maps and the frozen share; on any other env with
-    ``test_episodes`` > 0 the final policies' test returns, as ``safevar evaluate`` draws them."""
+    ``test_episodes`` > 0 the final policies' test returns, as ``safevar evaluate`` draws them. Both need the
+    final checkpoints: nothing without ``checkpoints``."""
     from safevar.deep.safe_ppo import CHECKPOINT_NAME, evaluate, load_checkpoint
 
+    if not checkpoints:
+        return {}
     geometry = point_mass_visits.point_mass_env(config.env)
     episodes = int(job.options.get("test_episodes", 0))
     if geometry is not None:

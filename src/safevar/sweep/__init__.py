@@ -463,16 +463,22 @@ def strip_timing(data: Any, fields: Sequence[str]) -> Any:
 TIMING_FIELDS = ("seconds",)
 
 
-def collect(experiment: Experiment, jobs: list[tuple[JobSpec, Path]]) -> list[Point]:
-    """The points of an experiment with their jobs' arrays, in grid order and trial order."""
+def collect(
+    experiment: Experiment,
+    jobs: list[tuple[JobSpec, Path]],
+    load: Callable[[JobSpec, Path], dict[str, Any]] | None = None,
+) -> list[Point]:
+    """The points of an experiment with their jobs' arrays, in grid order and trial order: each job's arrays
+    from its state folder's result file, or ``load(job, state)`` where given."""
     cls = get(experiment.algorithm).config_class()
+    load = load if load is not None else lambda job, state: load_result(state)
     points = []
     for index, (config, values) in enumerate(experiment.points):
         mine = sorted(
             ((j, s) for j, s in jobs if j.experiment == experiment.name and j.point == index),
             key=lambda pair: pair[0].trials,
         )
-        points.append(Point(index, config_from_dict(cls, config), values, [load_result(s) for _, s in mine]))
+        points.append(Point(index, config_from_dict(cls, config), values, [load(j, s) for j, s in mine]))
     return points
 
 
