@@ -47,6 +47,8 @@ def test_a_copy_without_job_records_reports_as_the_run_does(tmp_path, capsys, ag
         text, err = report(copy, capsys)
         assert "has no job records" in err and "trial folders" in err
         assert text == expected  # without episodes.csv too: the final score is the last row's score
+    assert main(["status", str(copy)]) == 2  # no job states to show, and it says why
+    assert "no job records" in capsys.readouterr().err
 
 
 def test_a_copy_with_an_unfinished_trial_is_refused_in_one_line(tmp_path, capsys):

@@ -26,6 +26,13 @@ def job_states(out: Path) -> list[tuple[str, str, str]]:
     if not plan_path.is_file() and (out / TRAIN_JOBS_DIR / PLAN_FILE).is_file():
         plan_path = out / TRAIN_JOBS_DIR / PLAN_FILE
     if not plan_path.is_file():
+        from safevar.runs.psi_runs import SWEEP_FILE
+
+        if (out / SWEEP_FILE).is_file():  # a train run's trial folders copied without their job records
+            raise FileNotFoundError(
+                f"{out} has a {SWEEP_FILE} but no job records ({TRAIN_JOBS_DIR}/{PLAN_FILE}): a copy of a run's "
+                "trial folders, which has no job states; safevar report reads it"
+            )
         raise FileNotFoundError(f"no {PLAN_FILE} in {out}: not a sweep directory")
     plan = read_json(plan_path)
     try:
